@@ -1,0 +1,28 @@
+//! Neural networks of GraspMolmo in candle: Molmo (CLIP vision tower, 2x2 attention pooling,
+//! SwiGLU projector, Qwen2-shaped decoder with a KV cache) and its generation loop.
+//! No file formats or CLI here: weights come through a candle `VarBuilder` (see `graspmolmo-weights`).
+
+pub mod error;
+pub mod generation;
+pub mod loading;
+pub mod molmo;
+
+pub use error::ModelError;
+pub use generation::{GenerationConfig, Generation, Sampling, StopReason};
+pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
+
+pub type Result<T> = std::result::Result<T, ModelError>;
+
+/// Picks the compute device: CUDA or Metal device 0 when that feature is built and a device is
+/// present, the CPU otherwise.
+pub fn default_device() -> candle_core::Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = candle_core::Device::new_cuda(0) {
+        return d;
+    }
+    #[cfg(feature = "metal")]
+    if let Ok(d) = candle_core::Device::new_metal(0) {
+        return d;
+    }
+    candle_core::Device::Cpu
+}

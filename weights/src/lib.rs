@@ -1,0 +1,31 @@
+//! Checkpoints on disk: finding the safetensors files of a model directory (single file or sharded
+//! with `model.safetensors.index.json`), validating names and shapes against what a model asks for,
+//! and memory-mapped loading into candle with one copy per tensor.
+//!
+//! The model crate describes what it needs as a list of [`TensorSpec`]s (recorded by building the
+//! module tree on a [`ShapeRecorder`]); this crate compares that list with the files and loads.
+
+mod checkpoint;
+mod error;
+mod recorder;
+mod synthetic;
+
+pub use checkpoint::{Checkpoint, TensorEntry};
+pub use error::{Mismatch, WeightsError};
+pub use recorder::ShapeRecorder;
+pub use synthetic::SyntheticBackend;
+
+/// A tensor a model asks for: its full name and shape.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+}
+
+impl TensorSpec {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+pub type Result<T> = std::result::Result<T, WeightsError>;
