@@ -1,1 +1,19 @@
-//! placeholder
+//! Everything that is data before it is a tensor: the Molmo tokenizer and prompt templates, the
+//! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
+//! token layout), and the point syntax of Molmo/GraspMolmo answers.
+
+pub mod error;
+pub mod image;
+pub mod points;
+pub mod preprocess;
+pub mod prompt;
+pub mod tokenizer;
+
+pub use error::DataError;
+pub use image::RgbImage;
+pub use points::{parse_point, Point, PointParse};
+pub use preprocess::{MolmoInputs, Processor, ProcessorConfig};
+pub use prompt::{PromptTemplate, TrainingTokens};
+pub use tokenizer::{MolmoTokenizer, SpecialTokens};
+
+pub type Result<T> = std::result::Result<T, DataError>;

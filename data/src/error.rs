@@ -1,0 +1,27 @@
+//! Errors of reading and preparing inputs; each names the file, field or value at fault.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("cannot read {path}: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("cannot decode image {path}: {reason}")]
+    Image { path: PathBuf, reason: String },
+    #[error("image has zero size ({width}x{height})")]
+    EmptyImage { width: usize, height: usize },
+    #[error("raw RGB buffer has {len} bytes, expected {width}x{height}x3 = {}", width * height * 3)]
+    RawSize { width: usize, height: usize, len: usize },
+    #[error("tokenizer {path}: {reason}")]
+    Tokenizer { path: PathBuf, reason: String },
+    #[error("tokenizer {path} lacks the special token {token}")]
+    MissingSpecialToken { path: PathBuf, token: String },
+    #[error("tokenization failed: {0}")]
+    Encode(String),
+    #[error("the prompt contains the image token {token:?}, which only the image block may hold")]
+    ImageTokenInPrompt { token: String },
+    #[error("empty {what}")]
+    Empty { what: &'static str },
+    #[error("preprocessor config {path}: {reason}")]
+    ProcessorConfig { path: PathBuf, reason: String },
+}

@@ -1,0 +1,86 @@
+//! Prompt templates and the text/token formats of inference (" User: ... Assistant:") and training
+//! (prompt + target with the loss mask, `design/molmo-model.md` §12).
+
+use crate::{DataError, MolmoTokenizer, Result, SpecialTokens};
+
+/// Named ways of asking for a grasp point.
+#[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PromptTemplate {
+    /// GraspMolmo's prompt: "Point to the grasp that would accomplish the following task: <task>".
+    #[default]
+    GraspMolmo,
+    /// Plain Molmo pointing (the paper's Molmo baseline): "Point to <task>".
+    MolmoPoint,
+    /// The text as given.
+    Raw,
+}
+
+impl PromptTemplate {
+    /// The user message for `task`.
+    pub fn render(&self, task: &str) -> String {
+        match self {
+            PromptTemplate::GraspMolmo => format!("Point to the grasp that would accomplish the following task: {task}"),
+            PromptTemplate::MolmoPoint => format!("Point to {task}"),
+            PromptTemplate::Raw => task.to_string(),
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "graspmolmo" | "grasp-molmo" => Some(Self::GraspMolmo),
+            "molmo-point" | "molmo" => Some(Self::MolmoPoint),
+            "raw" => Some(Self::Raw),
+            _ => None,
+        }
+    }
+}
+
+/// The user turn exactly as the HF processor tokenizes it (leading space, no newline).
+pub fn user_turn(message: &str) -> String {
+    format!(" User: {message} Assistant:")
+}
+
+/// Rejects text holding an image-block token: it would be read as part of the image layout.
+pub fn check_no_image_tokens(text: &str) -> Result<()> {
+    for token in SpecialTokens::IMAGE_TOKENS {
+        if text.contains(token) {
+            return Err(DataError::ImageTokenInPrompt { token: token.into() });
+        }
+    }
+    Ok(())
+}
+
+/// Token ids of the user turn for `message` (no BOS, no image block).
+pub fn encode_user_turn(tok: &MolmoTokenizer, message: &str) -> Result<Vec<u32>> {
+    check_no_image_tokens(message)?;
+    tok.encode(&user_turn(message))
+}
+
+/// One training sequence: `input_ids` = [BOS] + tokens[..-1], `labels` = tokens, and the loss
+/// mask (1 on the target tokens and the final EOS), aligned so that position t predicts labels[t].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TrainingTokens {
+    pub input_ids: Vec<u32>,
+    pub labels: Vec<u32>,
+    pub loss_mask: Vec<u8>,
+}
+
+/// Formats `prefix` (the image block, possibly empty) + user turn + " " + target + EOS.
+pub fn training_tokens(tok: &MolmoTokenizer, prefix: &[u32], message: &str, target: &str) -> Result<TrainingTokens> {
+    let user = encode_user_turn(tok, message)?;
+    check_no_image_tokens(target)?;
+    let mut answer = tok.encode(&format!(" {target}"))?;
+    if target.is_empty() {
+        return Err(DataError::Empty { what: "training target" });
+    }
+    answer.push(tok.special().eos);
+    let mut tokens = prefix.to_vec();
+    tokens.extend(&user);
+    let n_prompt = tokens.len();
+    tokens.extend(&answer);
+    let mut input_ids = vec![tok.special().bos()];
+    input_ids.extend(&tokens[..tokens.len() - 1]);
+    let loss_mask = (0..tokens.len()).map(|i| u8::from(i >= n_prompt)).collect();
+    Ok(TrainingTokens { input_ids, labels: tokens, loss_mask })
+}
