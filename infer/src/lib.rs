@@ -1,1 +1,12 @@
-//! placeholder
+//! The GraspMolmo inference side: turning processor outputs into model inputs, running Molmo on an
+//! image and a prompt, and the `graspmolmo` command-line tool (see `main.rs`).
+
+pub mod bench;
+pub mod error;
+pub mod inputs;
+pub mod runner;
+
+pub use error::InferError;
+pub use runner::{GenerateOutput, MolmoRunner, PointOut};
+
+pub type Result<T> = std::result::Result<T, InferError>;

@@ -1,1 +1,241 @@
-fn main(){}
+//! `graspmolmo`: task-oriented grasping with Molmo, from the command line.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::DType;
+use clap::{Parser, Subcommand, ValueEnum};
+use graspmolmo_data::{Processor, RgbImage};
+use graspmolmo_infer::{bench, inputs, InferError, MolmoRunner};
+use graspmolmo_model::{Config, GenerationConfig, Sampling};
+
+const EXIT_CODES: &str = "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field).";
+
+#[derive(Parser)]
+#[command(name = "graspmolmo", version, about = "Task-oriented grasping with Molmo (GraspMolmo), in one binary.", after_help = EXIT_CODES)]
+struct Cli {
+    /// Log more (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DtypeArg {
+    F32,
+    Bf16,
+    F16,
+}
+
+impl From<DtypeArg> for DType {
+    fn from(d: DtypeArg) -> Self {
+        match d {
+            DtypeArg::F32 => DType::F32,
+            DtypeArg::Bf16 => DType::BF16,
+            DtypeArg::F16 => DType::F16,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate Molmo's answer to a prompt, about an image or text-only.
+    #[command(after_help = EXIT_CODES)]
+    Generate {
+        /// Model directory (config.json, model.safetensors[.index.json], tokenizer.json).
+        #[arg(long)]
+        model: PathBuf,
+        /// RGB image (PNG or JPEG; grayscale/RGBA are converted).
+        #[arg(long)]
+        image: Option<PathBuf>,
+        /// The user message, e.g. "Point to the grasp that would accomplish the following task: pour me some tea".
+        #[arg(long)]
+        prompt: String,
+        #[arg(long, default_value_t = 256)]
+        max_new_tokens: usize,
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
+        /// Sample at this temperature instead of greedy decoding.
+        #[arg(long)]
+        temperature: Option<f64>,
+        /// Nucleus mass kept when sampling.
+        #[arg(long, default_value_t = 1.0)]
+        top_p: f64,
+        /// Seed of the sampler.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object {"token_ids", "text", "points"}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the model inputs of an image and prompt (input_ids, images, image_input_idx, image_masks) to safetensors.
+    #[command(after_help = EXIT_CODES)]
+    Inputs {
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long)]
+        prompt: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Folder with tokenizer.json and preprocessor_config.json (a model directory).
+        #[arg(long)]
+        model: PathBuf,
+    },
+    /// Benchmarks, printed as tables.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Vision encoding, prefill and decoding on a synthetic model (default: the mid-size config).
+    Model {
+        /// Tokenizer and preprocessor folder.
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long, default_value = "Point to the grasp that would accomplish the following task: pour me some tea")]
+        prompt: String,
+        /// A config.json to use instead of the built-in mid-size one.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 32)]
+        new_tokens: usize,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Preprocessing throughput (images/s) of each image, on the current thread.
+    Preprocess {
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long, required = true)]
+        image: Vec<PathBuf>,
+        #[arg(long, default_value = "Point to the grasp that would accomplish the following task: pour me some tea")]
+        prompt: String,
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn open_image(path: &Path) -> anyhow::Result<RgbImage> {
+    Ok(RgbImage::open(path).map_err(InferError::from)?)
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let device = graspmolmo_model::default_device();
+    match cli.command {
+        Command::Generate { model, image, prompt, max_new_tokens, dtype, temperature, top_p, seed, json } => {
+            let image = image.as_deref().map(open_image).transpose()?;
+            let runner = MolmoRunner::from_dir(&model, dtype.into(), &device)?;
+            let sampling = match temperature {
+                Some(t) => Sampling::TopP { temperature: t, top_p, seed },
+                None => Sampling::Greedy,
+            };
+            let cfg = GenerationConfig { max_new_tokens, sampling, ..Default::default() };
+            let out = runner.generate(image.as_ref(), &prompt, &cfg)?;
+            if json {
+                println!("{}", serde_json::to_string(&out)?);
+            } else {
+                println!("{}", out.text);
+            }
+        }
+        Command::Inputs { image, prompt, out, model } => {
+            let img = open_image(&image)?;
+            let processor = Processor::from_dir(&model).map_err(InferError::from)?;
+            let prepared = processor.process(&img, &prompt).map_err(InferError::from)?;
+            inputs::write_safetensors(&prepared, &out)?;
+            eprintln!(
+                "wrote {} ({} tokens, {} crops, tiling {}x{})",
+                out.display(),
+                prepared.input_ids.len(),
+                prepared.n_crops,
+                prepared.tiling.0,
+                prepared.tiling.1
+            );
+        }
+        Command::Bench(BenchCommand::Model { tokenizer, image, prompt, config, new_tokens, runs, dtype, json }) => {
+            let processor = Processor::from_dir(&tokenizer).map_err(InferError::from)?;
+            let img = open_image(&image)?;
+            let cfg = match &config {
+                Some(p) => Config::from_file(p).map_err(InferError::from)?,
+                None => Config::from_json(bench::MID_CONFIG).map_err(InferError::from)?,
+            };
+            let t = Instant::now();
+            let model = bench::synthetic_model(&cfg, dtype.into(), &device)?;
+            let load_s = t.elapsed().as_secs_f64();
+            let r = bench::bench_model(&model, &processor, &img, &prompt, new_tokens, runs.max(1), load_s)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                let threads = candle_core::utils::get_num_threads();
+                println!("model: hidden {} x {} layers, vision {} x {} layers; input {} tokens, {} crops; {threads} threads; {} runs", cfg.hidden_size, cfg.num_hidden_layers, cfg.vision.image_emb_dim, cfg.vision.image_num_layers, r.seq_len, r.crops, runs);
+                println!("| stage | median | runs |");
+                println!("|---|---|---|");
+                let fmt = |v: &[f64]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(", ");
+                println!("| synthetic weights build | {:.2} s | 1 |", r.load_s);
+                println!("| vision encoding | {:.3} s | {} |", bench::median(&r.vision_s), fmt(&r.vision_s));
+                println!("| prefill | {:.3} s | {} |", bench::median(&r.prefill_s), fmt(&r.prefill_s));
+                println!("| decode ({} tokens) | {:.2} tokens/s ({:.1} ms/token) | {} |", r.new_tokens, bench::median(&r.decode_tokens_per_s), 1000.0 / bench::median(&r.decode_tokens_per_s), fmt(&r.decode_tokens_per_s));
+                if let Some(b) = r.peak_rss_bytes {
+                    println!("| peak RSS | {:.2} GiB | |", b as f64 / (1u64 << 30) as f64);
+                }
+            }
+        }
+        Command::Bench(BenchCommand::Preprocess { tokenizer, image, prompt, runs, json }) => {
+            let processor = Processor::from_dir(&tokenizer).map_err(InferError::from)?;
+            let mut rows = Vec::new();
+            for path in &image {
+                let img = open_image(path)?;
+                let secs = bench::bench_preprocess(&processor, &img, &prompt, runs.max(1))?;
+                rows.push((path.display().to_string(), img.width, img.height, bench::median(&secs)));
+            }
+            if json {
+                let v: Vec<_> = rows
+                    .iter()
+                    .map(|(p, w, h, s)| serde_json::json!({"image": p, "width": w, "height": h, "median_s": s, "images_per_s": 1.0 / s}))
+                    .collect();
+                println!("{}", serde_json::to_string(&v)?);
+            } else {
+                println!("| image | size | median | images/s |");
+                println!("|---|---|---|---|");
+                for (p, w, h, s) in rows {
+                    println!("| {p} | {w}x{h} | {:.2} ms | {:.1} |", s * 1e3, 1.0 / s);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose);
+    match run(cli).context("graspmolmo failed") {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", e.root_cause());
+            let code = e.chain().find_map(|c| c.downcast_ref::<InferError>()).map_or(1, |ie| ie.exit_code());
+            ExitCode::from(code as u8)
+        }
+    }
+}

@@ -174,7 +174,7 @@ fn bad_image_inputs_are_typed_errors() {
     let inputs = ImageInputs::single(images.clone(), None, &idx).unwrap();
     let encoded = model.encode_image(&inputs).unwrap();
     let mut cache = model.new_cache();
-    let err = model.forward(&[ids.clone()], Some(&encoded), &mut cache).unwrap_err();
+    let err = model.forward(std::slice::from_ref(&ids), Some(&encoded), &mut cache).unwrap_err();
     assert!(matches!(err, ModelError::ImageIndexOutOfRange { value: 5000, seq_len: 5, .. }), "{err}");
     assert!(err.to_string().contains("5000"));
 

@@ -94,7 +94,7 @@ fn image_prompt_matches_reference() {
 
     // Full forward with hidden states: input of block 0, input of block 1, final after ln_f.
     let encoded = model.encode_image(&image).unwrap();
-    let x = model.inject(&model.embed(&[ids.clone()]).unwrap(), &encoded).unwrap();
+    let x = model.inject(&model.embed(std::slice::from_ref(&ids)).unwrap(), &encoded).unwrap();
     let mut cache = model.new_cache();
     let (hidden, inputs_of_blocks) = model.decode_hidden(x, &mut cache, true).unwrap();
     let want_h = &refs["hidden_states"];
@@ -124,11 +124,11 @@ fn text_prompt_matches_reference() {
     assert_eq!(ids, u32s(&refs["input_ids"]));
     let model = load_model();
     let mut cache = model.new_cache();
-    let x = model.embed(&[ids.clone()]).unwrap();
+    let x = model.embed(std::slice::from_ref(&ids)).unwrap();
     let (hidden, block_inputs) = model.decode_hidden(x, &mut cache, true).unwrap();
     let want_h = &refs["hidden_states"];
-    for k in 0..want_h.dim(0).unwrap() - 1 {
-        assert_close(&format!("text hidden {k}"), &f32s(&block_inputs[k]), &f32s(&want_h.i(k).unwrap()), TOL);
+    for (k, h) in block_inputs.iter().enumerate().take(want_h.dim(0).unwrap() - 1) {
+        assert_close(&format!("text hidden {k}"), &f32s(h), &f32s(&want_h.i(k).unwrap()), TOL);
     }
     assert_close("text final hidden", &f32s(&hidden), &f32s(&want_h.i(want_h.dim(0).unwrap() - 1).unwrap()), TOL);
     check_logits(&model, &hidden, &refs, "text prompt");

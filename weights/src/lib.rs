@@ -7,6 +7,7 @@
 
 mod checkpoint;
 mod error;
+pub mod fsutil;
 mod recorder;
 mod synthetic;
 

@@ -1,0 +1,28 @@
+//! Errors of the inference library; `exit_code` maps them onto the CLI's documented exit codes.
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    #[error(transparent)]
+    Data(#[from] graspmolmo_data::DataError),
+    #[error(transparent)]
+    Model(#[from] graspmolmo_model::ModelError),
+    #[error(transparent)]
+    Weights(#[from] graspmolmo_weights::WeightsError),
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("invalid argument {what}: {why}")]
+    Argument { what: &'static str, why: String },
+}
+
+impl InferError {
+    /// 2 for bad input or a missing resource, 1 for any other failure.
+    pub fn exit_code(&self) -> i32 {
+        use graspmolmo_model::ModelError as M;
+        match self {
+            InferError::Data(_) | InferError::Weights(_) | InferError::Argument { .. } => 2,
+            InferError::Model(M::Config { .. } | M::Weights(_) | M::Unsupported { .. } | M::TooLong { .. }) => 2,
+            InferError::Model(M::Generation(_) | M::EmptyPrompt) => 2,
+            _ => 1,
+        }
+    }
+}

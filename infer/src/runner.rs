@@ -1,0 +1,95 @@
+//! Molmo with its processor: load a model directory once, then answer prompts about images.
+
+use std::path::Path;
+
+use candle_core::{DType, Device};
+use graspmolmo_data::points::parse_points;
+use graspmolmo_data::{MolmoInputs, Processor, RgbImage};
+use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo};
+
+use crate::{inputs, Result};
+
+/// A point of the answer, in Molmo's 0-100 coordinates and, with an image, in its pixels.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PointOut {
+    pub x: f64,
+    pub y: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pixel: Option<[f64; 2]>,
+}
+
+/// What `generate` returns: the new token ids (a final stop token included), the decoded text
+/// (special tokens skipped) and the points it contains.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct GenerateOutput {
+    pub token_ids: Vec<u32>,
+    pub text: String,
+    pub points: Vec<PointOut>,
+}
+
+/// A loaded model and the tokenizer/processor of its directory.
+#[derive(Debug)]
+pub struct MolmoRunner {
+    pub model: Molmo,
+    pub processor: Processor,
+}
+
+impl MolmoRunner {
+    /// Loads `dir` (config.json, safetensors, tokenizer.json, preprocessor_config.json).
+    pub fn from_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        let processor = Processor::from_dir(dir)?;
+        let model = Molmo::from_dir(dir, dtype, device)?;
+        Ok(Self { model, processor })
+    }
+
+    /// Preprocesses and encodes an image once, for any number of prompts.
+    pub fn encode(&self, image: &RgbImage) -> Result<(MolmoInputs, EncodedImage)> {
+        let prepared = self.processor.process_image(image)?;
+        let encoded = self.model.encode_image(&inputs::image_inputs(&prepared, self.model.device())?)?;
+        Ok((prepared, encoded))
+    }
+
+    /// Answers `prompt` (the user message) about `image`, or text-only without one.
+    pub fn generate(&self, image: Option<&RgbImage>, prompt: &str, cfg: &GenerationConfig) -> Result<GenerateOutput> {
+        match image {
+            Some(img) => {
+                let (prepared, encoded) = self.encode(img)?;
+                Ok(self.generate_many(&prepared, &encoded, &[prompt], cfg)?.remove(0))
+            }
+            None => {
+                let ids = self.processor.text_ids(prompt)?;
+                let gen = self.model.generate(&ids, None, cfg)?;
+                self.output(gen.tokens, None)
+            }
+        }
+    }
+
+    /// Several prompts about one encoded image.
+    pub fn generate_many(
+        &self,
+        prepared: &MolmoInputs,
+        encoded: &EncodedImage,
+        prompts: &[&str],
+        cfg: &GenerationConfig,
+    ) -> Result<Vec<GenerateOutput>> {
+        let ids = prompts.iter().map(|p| self.processor.with_prompt(prepared, p)).collect::<graspmolmo_data::Result<Vec<_>>>()?;
+        let gens = self.model.generate_many(&ids, Some(encoded), cfg)?;
+        gens.into_iter().map(|g| self.output(g.tokens, Some(prepared.image_size))).collect()
+    }
+
+    fn output(&self, token_ids: Vec<u32>, image_size: Option<(usize, usize)>) -> Result<GenerateOutput> {
+        let text = self.processor.tokenizer.decode(&token_ids, true)?;
+        let points = parse_points(&text)
+            .into_iter()
+            .map(|p| PointOut {
+                x: p.x,
+                y: p.y,
+                pixel: image_size.map(|(w, h)| {
+                    let (u, v) = p.to_pixels(w, h);
+                    [u, v]
+                }),
+            })
+            .collect();
+        Ok(GenerateOutput { token_ids, text, points })
+    }
+}
