@@ -11,7 +11,11 @@ pub enum DataError {
     #[error("image has zero size ({width}x{height})")]
     EmptyImage { width: usize, height: usize },
     #[error("raw RGB buffer has {len} bytes, expected {width}x{height}x3 = {}", width * height * 3)]
-    RawSize { width: usize, height: usize, len: usize },
+    RawSize {
+        width: usize,
+        height: usize,
+        len: usize,
+    },
     #[error("tokenizer {path}: {reason}")]
     Tokenizer { path: PathBuf, reason: String },
     #[error("tokenizer {path} lacks the special token {token}")]

@@ -19,26 +19,42 @@ impl RgbImage {
             return Err(DataError::EmptyImage { width, height });
         }
         if data.len() != width * height * 3 {
-            return Err(DataError::RawSize { width, height, len: data.len() });
+            return Err(DataError::RawSize {
+                width,
+                height,
+                len: data.len(),
+            });
         }
-        Ok(Self { width, height, data })
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
     }
 
     /// Decodes a PNG or JPEG file. Grayscale, palette and 16-bit images are converted to RGB8 and
     /// alpha is dropped without compositing, as PIL's `convert("RGB")` does; no EXIF rotation.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })?;
+        let bytes = std::fs::read(path).map_err(|e| DataError::Read {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
         Self::decode(&bytes).map_err(|e| match e {
-            DataError::Image { reason, .. } => DataError::Image { path: path.into(), reason },
+            DataError::Image { reason, .. } => DataError::Image {
+                path: path.into(),
+                reason,
+            },
             other => other,
         })
     }
 
     /// Decodes PNG or JPEG bytes.
     pub fn decode(bytes: &[u8]) -> Result<Self> {
-        let img = ::image::load_from_memory(bytes)
-            .map_err(|e| DataError::Image { path: "<memory>".into(), reason: e.to_string() })?;
+        let img = ::image::load_from_memory(bytes).map_err(|e| DataError::Image {
+            path: "<memory>".into(),
+            reason: e.to_string(),
+        })?;
         let rgb = img.to_rgb8();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         Self::from_raw(w, h, rgb.into_raw())
@@ -47,7 +63,16 @@ impl RgbImage {
     /// Writes the image as PNG.
     pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
-        ::image::save_buffer(path, &self.data, self.width as u32, self.height as u32, ::image::ExtendedColorType::Rgb8)
-            .map_err(|e| DataError::Image { path: path.into(), reason: e.to_string() })
+        ::image::save_buffer(
+            path,
+            &self.data,
+            self.width as u32,
+            self.height as u32,
+            ::image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| DataError::Image {
+            path: path.into(),
+            reason: e.to_string(),
+        })
     }
 }

@@ -14,7 +14,10 @@ pub struct Point {
 impl Point {
     /// Pixel coordinates in an image of `width` x `height` (no clamping, as in the reference).
     pub fn to_pixels(&self, width: usize, height: usize) -> (f64, f64) {
-        (self.x / 100.0 * width as f64, self.y / 100.0 * height as f64)
+        (
+            self.x / 100.0 * width as f64,
+            self.y / 100.0 * height as f64,
+        )
     }
 
     /// True when both coordinates are finite and within 0..=100.
@@ -28,7 +31,11 @@ impl Point {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum PointParse {
     /// The first point of the first point element, with its `alt` text and element text.
-    Found { point: Point, alt: Option<String>, text: String },
+    Found {
+        point: Point,
+        alt: Option<String>,
+        text: String,
+    },
     /// No `<point>`/`<points>` element in the text.
     NoPoint,
     /// An element was found but is not well-formed XML (reference: None).
@@ -89,10 +96,15 @@ fn decode_entities(s: &str, attribute: bool) -> Result<String, String> {
                     "gt" => '>',
                     "quot" => '"',
                     "apos" => '\'',
-                    n if n.starts_with("#x") => {
-                        u32::from_str_radix(&n[2..], 16).ok().and_then(char::from_u32).ok_or("bad character reference")?
-                    }
-                    n if n.starts_with('#') => n[1..].parse().ok().and_then(char::from_u32).ok_or("bad character reference")?,
+                    n if n.starts_with("#x") => u32::from_str_radix(&n[2..], 16)
+                        .ok()
+                        .and_then(char::from_u32)
+                        .ok_or("bad character reference")?,
+                    n if n.starts_with('#') => n[1..]
+                        .parse()
+                        .ok()
+                        .and_then(char::from_u32)
+                        .ok_or("bad character reference")?,
                     _ => return Err(format!("undefined entity &{name};")),
                 };
                 out.push(c);
@@ -138,13 +150,25 @@ fn parse_element(s: &str) -> Result<Element, String> {
         }
         let n = rest.find(|c: char| !is_name_char(c)).unwrap_or(rest.len());
         if n == 0 {
-            return Err(format!("unexpected character in tag: {:?}", rest.chars().next()));
+            return Err(format!(
+                "unexpected character in tag: {:?}",
+                rest.chars().next()
+            ));
         }
         let name = rest[..n].to_string();
-        rest = rest[n..].trim_start().strip_prefix('=').ok_or_else(|| format!("attribute {name} has no value"))?;
+        rest = rest[n..]
+            .trim_start()
+            .strip_prefix('=')
+            .ok_or_else(|| format!("attribute {name} has no value"))?;
         rest = rest.trim_start();
-        let quote = rest.chars().next().filter(|c| *c == '"' || *c == '\'').ok_or("attribute value not quoted")?;
-        let close = rest[1..].find(quote).ok_or("unterminated attribute value")?;
+        let quote = rest
+            .chars()
+            .next()
+            .filter(|c| *c == '"' || *c == '\'')
+            .ok_or("attribute value not quoted")?;
+        let close = rest[1..]
+            .find(quote)
+            .ok_or("unterminated attribute value")?;
         let value = decode_entities(&rest[1..1 + close], true)?;
         if attrs.insert(name.clone(), value).is_some() {
             return Err(format!("duplicate attribute {name}"));
@@ -152,7 +176,9 @@ fn parse_element(s: &str) -> Result<Element, String> {
         rest = &rest[close + 2..];
     }
     let closing = format!("</{tag}>");
-    let content = rest.strip_suffix(&closing).ok_or_else(|| format!("mismatched closing tag for <{tag}>"))?;
+    let content = rest
+        .strip_suffix(&closing)
+        .ok_or_else(|| format!("mismatched closing tag for <{tag}>"))?;
     let text = decode_entities(content, false)?;
     Ok(Element { tag, attrs, text })
 }
@@ -164,7 +190,11 @@ fn python_float(s: &str) -> Option<f64> {
     let t = if t.contains('_') {
         let b = t.as_bytes();
         let ok = b.iter().enumerate().all(|(i, &c)| {
-            c != b'_' || (i > 0 && i + 1 < b.len() && b[i - 1].is_ascii_digit() && b[i + 1].is_ascii_digit())
+            c != b'_'
+                || (i > 0
+                    && i + 1 < b.len()
+                    && b[i - 1].is_ascii_digit()
+                    && b[i + 1].is_ascii_digit())
         });
         if !ok {
             return None;
@@ -175,7 +205,9 @@ fn python_float(s: &str) -> Option<f64> {
     };
     let lower = t.to_ascii_lowercase();
     let unsigned = lower.trim_start_matches(['+', '-']);
-    if !matches!(unsigned, "inf" | "infinity" | "nan") && !unsigned.starts_with(|c: char| c.is_ascii_digit() || c == '.') {
+    if !matches!(unsigned, "inf" | "infinity" | "nan")
+        && !unsigned.starts_with(|c: char| c.is_ascii_digit() || c == '.')
+    {
         return None;
     }
     lower.parse().ok()
@@ -185,13 +217,20 @@ fn coordinate(el: &Element, attribute: &str) -> Result<f64, PointParse> {
     let value = el
         .attrs
         .get(attribute)
-        .ok_or_else(|| PointParse::MissingCoordinate { attribute: attribute.into() })?;
-    python_float(value).ok_or_else(|| PointParse::BadNumber { attribute: attribute.into(), value: value.clone() })
+        .ok_or_else(|| PointParse::MissingCoordinate {
+            attribute: attribute.into(),
+        })?;
+    python_float(value).ok_or_else(|| PointParse::BadNumber {
+        attribute: attribute.into(),
+        value: value.clone(),
+    })
 }
 
 /// GraspMolmo's `parse_point`: the first point of the first point element in `text`.
 pub fn parse_point(text: &str) -> PointParse {
-    let Some(m) = first_match(text) else { return PointParse::NoPoint };
+    let Some(m) = first_match(text) else {
+        return PointParse::NoPoint;
+    };
     let el = match parse_element(m) {
         Ok(el) => el,
         Err(reason) => return PointParse::Malformed { reason },
@@ -209,28 +248,45 @@ pub fn parse_point(text: &str) -> PointParse {
         Ok(v) => v,
         Err(e) => return e,
     };
-    PointParse::Found { point: Point { x, y }, alt: el.attrs.get("alt").cloned(), text: el.text }
+    PointParse::Found {
+        point: Point { x, y },
+        alt: el.attrs.get("alt").cloned(),
+        text: el.text,
+    }
 }
 
 /// Every point of the first point element (`x`, `y` or `x1`, `y1`, `x2`, `y2`, ...).
 pub fn parse_points(text: &str) -> Vec<Point> {
-    let Some(el) = first_match(text).and_then(|m| parse_element(m).ok()) else { return vec![] };
+    let Some(el) = first_match(text).and_then(|m| parse_element(m).ok()) else {
+        return vec![];
+    };
     let get = |a: &str| el.attrs.get(a).and_then(|v| python_float(v));
     match el.tag.as_str() {
-        "point" => get("x").zip(get("y")).map(|(x, y)| vec![Point { x, y }]).unwrap_or_default(),
-        "points" => (1..).map_while(|i| get(&format!("x{i}")).zip(get(&format!("y{i}")))).map(|(x, y)| Point { x, y }).collect(),
+        "point" => get("x")
+            .zip(get("y"))
+            .map(|(x, y)| vec![Point { x, y }])
+            .unwrap_or_default(),
+        "points" => (1..)
+            .map_while(|i| get(&format!("x{i}")).zip(get(&format!("y{i}"))))
+            .map(|(x, y)| Point { x, y })
+            .collect(),
         _ => vec![],
     }
 }
 
 fn escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 /// Molmo's `points_to_text`: one decimal, several points sorted by (x, y) after rounding.
 pub fn format_points(points: &[Point], alt: &str, text: &str) -> String {
-    let mut rounded: Vec<(f64, f64)> =
-        points.iter().map(|p| ((p.x * 10.0).round() / 10.0, (p.y * 10.0).round() / 10.0)).collect();
+    let mut rounded: Vec<(f64, f64)> = points
+        .iter()
+        .map(|p| ((p.x * 10.0).round() / 10.0, (p.y * 10.0).round() / 10.0))
+        .collect();
     let (alt, text) = (escape(alt), escape(text));
     if rounded.len() == 1 {
         let (x, y) = rounded[0];

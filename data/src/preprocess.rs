@@ -42,7 +42,10 @@ impl ProcessorConfig {
     /// Reads `preprocessor_config.json`, checking that its geometry is one this processor handles.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let err = |reason: String| DataError::ProcessorConfig { path: path.into(), reason };
+        let err = |reason: String| DataError::ProcessorConfig {
+            path: path.into(),
+            reason,
+        };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let cfg: Self = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
         cfg.check().map_err(err)?;
@@ -116,7 +119,10 @@ pub struct MolmoInputs {
 impl MolmoInputs {
     /// Number of tokens before the user turn (BOS + image block).
     pub fn image_prefix_len(&self, special: &SpecialTokens) -> usize {
-        self.input_ids.iter().rposition(|&t| t == special.im_end).map_or(1, |p| p + 1)
+        self.input_ids
+            .iter()
+            .rposition(|&t| t == special.im_end)
+            .map_or(1, |p| p + 1)
     }
 }
 
@@ -161,14 +167,24 @@ fn spans(n: usize, m: usize) -> Vec<Span> {
                     *w *= r;
                 }
             }
-            Span { start: start as usize, weights }
+            Span {
+                start: start as usize,
+                weights,
+            }
         })
         .collect()
 }
 
 /// `tf.image.resize(x, [out_h, out_w], bilinear, antialias=True)` of an HWC f32 image with `ch`
 /// channels: rows first, then columns, f32 accumulation in ascending tap order; clipped to [0, 1].
-pub fn resize_tf_antialias(src: &[f32], h: usize, w: usize, ch: usize, out_h: usize, out_w: usize) -> Vec<f32> {
+pub fn resize_tf_antialias(
+    src: &[f32],
+    h: usize,
+    w: usize,
+    ch: usize,
+    out_h: usize,
+    out_w: usize,
+) -> Vec<f32> {
     let row = w * ch;
     let mut mid = vec![0f32; out_h * row];
     for (y, span) in spans(h, out_h).iter().enumerate() {
@@ -203,7 +219,12 @@ pub fn resize_tf_antialias(src: &[f32], h: usize, w: usize, ch: usize, out_h: us
 
 /// Letterbox of `image` into `dh` x `dw`: aspect-preserving TF resize (sizes truncated from f32),
 /// centred zero padding, then CLIP normalisation of every pixel. Returns (HWC f32, validity mask).
-pub fn resize_and_pad(image: &RgbImage, dh: usize, dw: usize, cfg: &ProcessorConfig) -> (Vec<f32>, Vec<bool>) {
+pub fn resize_and_pad(
+    image: &RgbImage,
+    dh: usize,
+    dw: usize,
+    cfg: &ProcessorConfig,
+) -> (Vec<f32>, Vec<bool>) {
     let (h, w) = (image.height, image.width);
     let s = (dh as f32 / h as f32).min(dw as f32 / w as f32);
     // A side that would vanish keeps one pixel (the reference cannot resize to zero).
@@ -264,7 +285,10 @@ pub fn select_tiling(h: usize, w: usize, cfg: &ProcessorConfig) -> (usize, usize
     let pick = if req.iter().all(|&r| r < 1.0) {
         first_best(&req, |a, b| a > b)
     } else {
-        let adj: Vec<f32> = req.iter().map(|&r| if r < 1.0 { 1e10 } else { r }).collect();
+        let adj: Vec<f32> = req
+            .iter()
+            .map(|&r| if r < 1.0 { 1e10 } else { r })
+            .collect();
         first_best(&adj, |a, b| a < b)
     };
     cands[pick]
@@ -293,7 +317,14 @@ pub struct Processor {
 
 /// Copies the patches of the 336x336 window at (y0, x0) of an HWC canvas of width `cw` into
 /// `out` ([patches, patch_dim], (dy, dx, c) order).
-fn patchify(canvas: &[f32], cw: usize, y0: usize, x0: usize, cfg: &ProcessorConfig, out: &mut Vec<f32>) {
+fn patchify(
+    canvas: &[f32],
+    cw: usize,
+    y0: usize,
+    x0: usize,
+    cfg: &ProcessorConfig,
+    out: &mut Vec<f32>,
+) {
     let (n, p) = (cfg.patches(), cfg.image_patch_size);
     for py in 0..n {
         for px in 0..n {
@@ -306,7 +337,14 @@ fn patchify(canvas: &[f32], cw: usize, y0: usize, x0: usize, cfg: &ProcessorConf
 }
 
 /// Fraction of real pixels in each patch of the window at (y0, x0) of a mask of width `cw`.
-fn patch_fractions(mask: &[bool], cw: usize, y0: usize, x0: usize, cfg: &ProcessorConfig, out: &mut Vec<f32>) {
+fn patch_fractions(
+    mask: &[bool],
+    cw: usize,
+    y0: usize,
+    x0: usize,
+    cfg: &ProcessorConfig,
+    out: &mut Vec<f32>,
+) {
     let (n, p) = (cfg.patches(), cfg.image_patch_size);
     for py in 0..n {
         for px in 0..n {
@@ -333,7 +371,11 @@ impl Processor {
         let dir = dir.as_ref();
         let tokenizer = MolmoTokenizer::from_dir(dir)?;
         let pc = dir.join("preprocessor_config.json");
-        let config = if pc.is_file() { ProcessorConfig::from_file(pc)? } else { ProcessorConfig::default() };
+        let config = if pc.is_file() {
+            ProcessorConfig::from_file(pc)?
+        } else {
+            ProcessorConfig::default()
+        };
         Ok(Self { tokenizer, config })
     }
 
@@ -403,7 +445,11 @@ impl Processor {
             }
         }
 
-        ImageLayout { tiling: (rows, cols), input_ids: ids, image_input_idx: idx }
+        ImageLayout {
+            tiling: (rows, cols),
+            input_ids: ids,
+            image_input_idx: idx,
+        }
     }
 
     /// The processor's `process(text=message, images=[image])`.
@@ -417,8 +463,14 @@ impl Processor {
     /// Crops, masks, the image token block (after BOS) and `image_input_idx`, without text.
     pub fn process_image(&self, image: &RgbImage) -> Result<MolmoInputs> {
         let cfg = &self.config;
-        if image.width == 0 || image.height == 0 || image.data.len() != image.width * image.height * 3 {
-            return Err(DataError::EmptyImage { width: image.width, height: image.height });
+        if image.width == 0
+            || image.height == 0
+            || image.data.len() != image.width * image.height * 3
+        {
+            return Err(DataError::EmptyImage {
+                width: image.width,
+                height: image.height,
+            });
         }
         let layout = self.layout(image.width, image.height);
         let (rows, cols) = layout.tiling;

@@ -20,7 +20,9 @@ impl PromptTemplate {
     /// The user message for `task`.
     pub fn render(&self, task: &str) -> String {
         match self {
-            PromptTemplate::GraspMolmo => format!("Point to the grasp that would accomplish the following task: {task}"),
+            PromptTemplate::GraspMolmo => {
+                format!("Point to the grasp that would accomplish the following task: {task}")
+            }
             PromptTemplate::MolmoPoint => format!("Point to {task}"),
             PromptTemplate::Raw => task.to_string(),
         }
@@ -45,7 +47,9 @@ pub fn user_turn(message: &str) -> String {
 pub fn check_no_image_tokens(text: &str) -> Result<()> {
     for token in SpecialTokens::IMAGE_TOKENS {
         if text.contains(token) {
-            return Err(DataError::ImageTokenInPrompt { token: token.into() });
+            return Err(DataError::ImageTokenInPrompt {
+                token: token.into(),
+            });
         }
     }
     Ok(())
@@ -67,12 +71,19 @@ pub struct TrainingTokens {
 }
 
 /// Formats `prefix` (the image block, possibly empty) + user turn + " " + target + EOS.
-pub fn training_tokens(tok: &MolmoTokenizer, prefix: &[u32], message: &str, target: &str) -> Result<TrainingTokens> {
+pub fn training_tokens(
+    tok: &MolmoTokenizer,
+    prefix: &[u32],
+    message: &str,
+    target: &str,
+) -> Result<TrainingTokens> {
     let user = encode_user_turn(tok, message)?;
     check_no_image_tokens(target)?;
     let mut answer = tok.encode(&format!(" {target}"))?;
     if target.is_empty() {
-        return Err(DataError::Empty { what: "training target" });
+        return Err(DataError::Empty {
+            what: "training target",
+        });
     }
     answer.push(tok.special().eos);
     let mut tokens = prefix.to_vec();
@@ -82,5 +93,9 @@ pub fn training_tokens(tok: &MolmoTokenizer, prefix: &[u32], message: &str, targ
     let mut input_ids = vec![tok.special().bos()];
     input_ids.extend(&tokens[..tokens.len() - 1]);
     let loss_mask = (0..tokens.len()).map(|i| u8::from(i >= n_prompt)).collect();
-    Ok(TrainingTokens { input_ids, labels: tokens, loss_mask })
+    Ok(TrainingTokens {
+        input_ids,
+        labels: tokens,
+        loss_mask,
+    })
 }

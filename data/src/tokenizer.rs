@@ -24,7 +24,13 @@ impl SpecialTokens {
     pub const IMAGE: &'static str = "<|image|>";
     pub const EOS: &'static str = "<|endoftext|>";
     /// The texts that only the image block may contain.
-    pub const IMAGE_TOKENS: [&'static str; 5] = [Self::IM_START, Self::IM_END, Self::IM_PATCH, Self::IM_COL, Self::IMAGE];
+    pub const IMAGE_TOKENS: [&'static str; 5] = [
+        Self::IM_START,
+        Self::IM_END,
+        Self::IM_PATCH,
+        Self::IM_COL,
+        Self::IMAGE,
+    ];
 
     /// BOS as the processor uses it (the tokenizer has none, so EOS).
     pub fn bos(&self) -> u32 {
@@ -45,14 +51,22 @@ impl MolmoTokenizer {
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
         if !path.is_file() {
-            return Err(DataError::Tokenizer { path, reason: "file not found".into() });
+            return Err(DataError::Tokenizer {
+                path,
+                reason: "file not found".into(),
+            });
         }
-        let inner = tokenizers::Tokenizer::from_file(&path)
-            .map_err(|e| DataError::Tokenizer { path: path.clone(), reason: e.to_string() })?;
+        let inner = tokenizers::Tokenizer::from_file(&path).map_err(|e| DataError::Tokenizer {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
         let id = |token: &str| {
             inner
                 .token_to_id(token)
-                .ok_or_else(|| DataError::MissingSpecialToken { path: path.clone(), token: token.into() })
+                .ok_or_else(|| DataError::MissingSpecialToken {
+                    path: path.clone(),
+                    token: token.into(),
+                })
         };
         let special = SpecialTokens {
             im_start: id(SpecialTokens::IM_START)?,
@@ -62,7 +76,11 @@ impl MolmoTokenizer {
             image: id(SpecialTokens::IMAGE)?,
             eos: id(SpecialTokens::EOS)?,
         };
-        Ok(Self { inner, special, path })
+        Ok(Self {
+            inner,
+            special,
+            path,
+        })
     }
 
     /// Loads `dir/tokenizer.json` of a model directory.
@@ -81,19 +99,27 @@ impl MolmoTokenizer {
     /// Encodes without adding special tokens (Qwen2 adds none); special-token text in `text`
     /// becomes its id, as in the reference.
     pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
-        let enc = self.inner.encode(text, false).map_err(|e| DataError::Encode(e.to_string()))?;
+        let enc = self
+            .inner
+            .encode(text, false)
+            .map_err(|e| DataError::Encode(e.to_string()))?;
         Ok(enc.get_ids().to_vec())
     }
 
     /// The token strings of `text` (byte-level symbols such as `ĠUser`).
     pub fn tokens(&self, text: &str) -> Result<Vec<String>> {
-        let enc = self.inner.encode(text, false).map_err(|e| DataError::Encode(e.to_string()))?;
+        let enc = self
+            .inner
+            .encode(text, false)
+            .map_err(|e| DataError::Encode(e.to_string()))?;
         Ok(enc.get_tokens().to_vec())
     }
 
     /// Decodes ids; with `skip_special` the special and added tokens are left out.
     pub fn decode(&self, ids: &[u32], skip_special: bool) -> Result<String> {
-        self.inner.decode(ids, skip_special).map_err(|e| DataError::Encode(e.to_string()))
+        self.inner
+            .decode(ids, skip_special)
+            .map_err(|e| DataError::Encode(e.to_string()))
     }
 
     /// Vocabulary size including added tokens (152069 for Molmo).

@@ -20,7 +20,10 @@ pub const MID_CONFIG: &str = r#"{
 
 /// A model with seeded synthetic weights for `cfg`.
 pub fn synthetic_model(cfg: &Config, dtype: DType, device: &Device) -> Result<Molmo> {
-    Ok(Molmo::new(cfg, SyntheticBackend::new(7, 0.02).var_builder(dtype, device))?)
+    Ok(Molmo::new(
+        cfg,
+        SyntheticBackend::new(7, 0.02).var_builder(dtype, device),
+    )?)
 }
 
 /// Peak resident set size of this process (VmHWM), in bytes, where /proc exposes it.
@@ -58,7 +61,15 @@ pub struct ModelBench {
 
 /// Vision encoding, prefill (decoder over the prompt with the image added) and cached decoding of
 /// `new_tokens` forced tokens, `runs` times.
-pub fn bench_model(model: &Molmo, processor: &Processor, image: &RgbImage, prompt: &str, new_tokens: usize, runs: usize, load_s: f64) -> Result<ModelBench> {
+pub fn bench_model(
+    model: &Molmo,
+    processor: &Processor,
+    image: &RgbImage,
+    prompt: &str,
+    new_tokens: usize,
+    runs: usize,
+    load_s: f64,
+) -> Result<ModelBench> {
     let prepared = processor.process(image, prompt)?;
     let img = inputs::image_inputs(&prepared, model.device())?;
     let ids = prepared.input_ids.clone();
@@ -86,15 +97,26 @@ pub fn bench_model(model: &Molmo, processor: &Processor, image: &RgbImage, promp
             let logits = model.forward(&[vec![next]], None, &mut cache)?;
             next = graspmolmo_model::generation::argmax(&logits.squeeze(0)?.to_vec1::<f32>()?);
         }
-        out.decode_tokens_per_s.push(new_tokens as f64 / t.elapsed().as_secs_f64());
-        tracing::info!(run, vision = out.vision_s[run], prefill = out.prefill_s[run], "bench run");
+        out.decode_tokens_per_s
+            .push(new_tokens as f64 / t.elapsed().as_secs_f64());
+        tracing::info!(
+            run,
+            vision = out.vision_s[run],
+            prefill = out.prefill_s[run],
+            "bench run"
+        );
     }
     out.peak_rss_bytes = peak_rss_bytes();
     Ok(out)
 }
 
 /// Preprocessing throughput of one image (images/s), `runs` timed repetitions after a warm-up.
-pub fn bench_preprocess(processor: &Processor, image: &RgbImage, prompt: &str, runs: usize) -> Result<Vec<f64>> {
+pub fn bench_preprocess(
+    processor: &Processor,
+    image: &RgbImage,
+    prompt: &str,
+    runs: usize,
+) -> Result<Vec<f64>> {
     processor.process(image, prompt)?;
     let mut secs = Vec::with_capacity(runs);
     for _ in 0..runs {

@@ -20,7 +20,9 @@ impl InferError {
         use graspmolmo_model::ModelError as M;
         match self {
             InferError::Data(_) | InferError::Weights(_) | InferError::Argument { .. } => 2,
-            InferError::Model(M::Config { .. } | M::Weights(_) | M::Unsupported { .. } | M::TooLong { .. }) => 2,
+            InferError::Model(
+                M::Config { .. } | M::Weights(_) | M::Unsupported { .. } | M::TooLong { .. },
+            ) => 2,
             InferError::Model(M::Generation(_) | M::EmptyPrompt) => 2,
             _ => 1,
         }

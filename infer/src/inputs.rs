@@ -12,14 +12,28 @@ use crate::Result;
 
 /// The four arrays as unbatched tensors, in the processor's dtypes.
 pub fn to_tensors(inputs: &MolmoInputs, device: &Device) -> Result<Vec<(&'static str, Tensor)>> {
-    let (t, p, d, c) = (inputs.n_crops, inputs.patches_per_crop, inputs.patch_dim, inputs.pooled_per_crop);
+    let (t, p, d, c) = (
+        inputs.n_crops,
+        inputs.patches_per_crop,
+        inputs.patch_dim,
+        inputs.pooled_per_crop,
+    );
     let ids: Vec<i64> = inputs.input_ids.iter().map(|&v| v as i64).collect();
     let n = ids.len();
     Ok(vec![
         ("input_ids", Tensor::from_vec(ids, n, device)?),
-        ("images", Tensor::from_slice(&inputs.images, (t, p, d), device)?),
-        ("image_input_idx", Tensor::from_slice(&inputs.image_input_idx, (t, c), device)?),
-        ("image_masks", Tensor::from_slice(&inputs.image_masks, (t, p), device)?),
+        (
+            "images",
+            Tensor::from_slice(&inputs.images, (t, p, d), device)?,
+        ),
+        (
+            "image_input_idx",
+            Tensor::from_slice(&inputs.image_input_idx, (t, c), device)?,
+        ),
+        (
+            "image_masks",
+            Tensor::from_slice(&inputs.image_masks, (t, p), device)?,
+        ),
     ])
 }
 
@@ -35,9 +49,13 @@ pub fn image_inputs(inputs: &MolmoInputs, device: &Device) -> Result<ImageInputs
 /// Writes the four arrays to `path` atomically.
 pub fn write_safetensors(inputs: &MolmoInputs, path: &Path) -> Result<()> {
     let tensors = to_tensors(inputs, &Device::Cpu)?;
-    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (*n, t)), None).map_err(|e| {
-        crate::InferError::Argument { what: "inputs", why: format!("cannot serialize: {e}") }
-    })?;
+    let bytes =
+        safetensors::serialize(tensors.iter().map(|(n, t)| (*n, t)), None).map_err(|e| {
+            crate::InferError::Argument {
+                what: "inputs",
+                why: format!("cannot serialize: {e}"),
+            }
+        })?;
     graspmolmo_weights::fsutil::write_atomic(path, &bytes)?;
     Ok(())
 }

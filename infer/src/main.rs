@@ -11,7 +11,13 @@ use graspmolmo_data::{Processor, RgbImage};
 use graspmolmo_infer::{bench, inputs, InferError, MolmoRunner};
 use graspmolmo_model::{Config, GenerationConfig, Sampling};
 
-const EXIT_CODES: &str = "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field).";
+/// Large tensors are allocated and freed at every op; mimalloc reuses their pages instead of
+/// returning them to the OS and faulting fresh zeroed ones in each time (glibc's mmap path).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+const EXIT_CODES: &str =
+    "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field).";
 
 #[derive(Parser)]
 #[command(name = "graspmolmo", version, about = "Task-oriented grasping with Molmo (GraspMolmo), in one binary.", after_help = EXIT_CODES)]
@@ -98,7 +104,10 @@ enum BenchCommand {
         tokenizer: PathBuf,
         #[arg(long)]
         image: PathBuf,
-        #[arg(long, default_value = "Point to the grasp that would accomplish the following task: pour me some tea")]
+        #[arg(
+            long,
+            default_value = "Point to the grasp that would accomplish the following task: pour me some tea"
+        )]
         prompt: String,
         /// A config.json to use instead of the built-in mid-size one.
         #[arg(long)]
@@ -118,7 +127,10 @@ enum BenchCommand {
         tokenizer: PathBuf,
         #[arg(long, required = true)]
         image: Vec<PathBuf>,
-        #[arg(long, default_value = "Point to the grasp that would accomplish the following task: pour me some tea")]
+        #[arg(
+            long,
+            default_value = "Point to the grasp that would accomplish the following task: pour me some tea"
+        )]
         prompt: String,
         #[arg(long, default_value_t = 20)]
         runs: usize,
@@ -133,8 +145,12 @@ fn init_logging(verbose: u8) {
         1 => "info",
         _ => "debug",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 fn open_image(path: &Path) -> anyhow::Result<RgbImage> {
@@ -144,14 +160,32 @@ fn open_image(path: &Path) -> anyhow::Result<RgbImage> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let device = graspmolmo_model::default_device();
     match cli.command {
-        Command::Generate { model, image, prompt, max_new_tokens, dtype, temperature, top_p, seed, json } => {
+        Command::Generate {
+            model,
+            image,
+            prompt,
+            max_new_tokens,
+            dtype,
+            temperature,
+            top_p,
+            seed,
+            json,
+        } => {
             let image = image.as_deref().map(open_image).transpose()?;
             let runner = MolmoRunner::from_dir(&model, dtype.into(), &device)?;
             let sampling = match temperature {
-                Some(t) => Sampling::TopP { temperature: t, top_p, seed },
+                Some(t) => Sampling::TopP {
+                    temperature: t,
+                    top_p,
+                    seed,
+                },
                 None => Sampling::Greedy,
             };
-            let cfg = GenerationConfig { max_new_tokens, sampling, ..Default::default() };
+            let cfg = GenerationConfig {
+                max_new_tokens,
+                sampling,
+                ..Default::default()
+            };
             let out = runner.generate(image.as_ref(), &prompt, &cfg)?;
             if json {
                 println!("{}", serde_json::to_string(&out)?);
@@ -159,7 +193,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", out.text);
             }
         }
-        Command::Inputs { image, prompt, out, model } => {
+        Command::Inputs {
+            image,
+            prompt,
+            out,
+            model,
+        } => {
             let img = open_image(&image)?;
             let processor = Processor::from_dir(&model).map_err(InferError::from)?;
             let prepared = processor.process(&img, &prompt).map_err(InferError::from)?;
@@ -173,7 +212,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 prepared.tiling.1
             );
         }
-        Command::Bench(BenchCommand::Model { tokenizer, image, prompt, config, new_tokens, runs, dtype, json }) => {
+        Command::Bench(BenchCommand::Model {
+            tokenizer,
+            image,
+            prompt,
+            config,
+            new_tokens,
+            runs,
+            dtype,
+            json,
+        }) => {
             let processor = Processor::from_dir(&tokenizer).map_err(InferError::from)?;
             let img = open_image(&image)?;
             let cfg = match &config {
@@ -183,7 +231,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let t = Instant::now();
             let model = bench::synthetic_model(&cfg, dtype.into(), &device)?;
             let load_s = t.elapsed().as_secs_f64();
-            let r = bench::bench_model(&model, &processor, &img, &prompt, new_tokens, runs.max(1), load_s)?;
+            let r = bench::bench_model(
+                &model,
+                &processor,
+                &img,
+                &prompt,
+                new_tokens,
+                runs.max(1),
+                load_s,
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -191,23 +247,53 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("model: hidden {} x {} layers, vision {} x {} layers; input {} tokens, {} crops; {threads} threads; {} runs", cfg.hidden_size, cfg.num_hidden_layers, cfg.vision.image_emb_dim, cfg.vision.image_num_layers, r.seq_len, r.crops, runs);
                 println!("| stage | median | runs |");
                 println!("|---|---|---|");
-                let fmt = |v: &[f64]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(", ");
+                let fmt = |v: &[f64]| {
+                    v.iter()
+                        .map(|x| format!("{x:.3}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
                 println!("| synthetic weights build | {:.2} s | 1 |", r.load_s);
-                println!("| vision encoding | {:.3} s | {} |", bench::median(&r.vision_s), fmt(&r.vision_s));
-                println!("| prefill | {:.3} s | {} |", bench::median(&r.prefill_s), fmt(&r.prefill_s));
-                println!("| decode ({} tokens) | {:.2} tokens/s ({:.1} ms/token) | {} |", r.new_tokens, bench::median(&r.decode_tokens_per_s), 1000.0 / bench::median(&r.decode_tokens_per_s), fmt(&r.decode_tokens_per_s));
+                println!(
+                    "| vision encoding | {:.3} s | {} |",
+                    bench::median(&r.vision_s),
+                    fmt(&r.vision_s)
+                );
+                println!(
+                    "| prefill | {:.3} s | {} |",
+                    bench::median(&r.prefill_s),
+                    fmt(&r.prefill_s)
+                );
+                println!(
+                    "| decode ({} tokens) | {:.2} tokens/s ({:.1} ms/token) | {} |",
+                    r.new_tokens,
+                    bench::median(&r.decode_tokens_per_s),
+                    1000.0 / bench::median(&r.decode_tokens_per_s),
+                    fmt(&r.decode_tokens_per_s)
+                );
                 if let Some(b) = r.peak_rss_bytes {
                     println!("| peak RSS | {:.2} GiB | |", b as f64 / (1u64 << 30) as f64);
                 }
             }
         }
-        Command::Bench(BenchCommand::Preprocess { tokenizer, image, prompt, runs, json }) => {
+        Command::Bench(BenchCommand::Preprocess {
+            tokenizer,
+            image,
+            prompt,
+            runs,
+            json,
+        }) => {
             let processor = Processor::from_dir(&tokenizer).map_err(InferError::from)?;
             let mut rows = Vec::new();
             for path in &image {
                 let img = open_image(path)?;
                 let secs = bench::bench_preprocess(&processor, &img, &prompt, runs.max(1))?;
-                rows.push((path.display().to_string(), img.width, img.height, bench::median(&secs)));
+                rows.push((
+                    path.display().to_string(),
+                    img.width,
+                    img.height,
+                    bench::median(&secs),
+                ));
             }
             if json {
                 let v: Vec<_> = rows
@@ -234,7 +320,10 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", e.root_cause());
-            let code = e.chain().find_map(|c| c.downcast_ref::<InferError>()).map_or(1, |ie| ie.exit_code());
+            let code = e
+                .chain()
+                .find_map(|c| c.downcast_ref::<InferError>())
+                .map_or(1, |ie| ie.exit_code());
             ExitCode::from(code as u8)
         }
     }

@@ -45,16 +45,25 @@ impl MolmoRunner {
     /// Preprocesses and encodes an image once, for any number of prompts.
     pub fn encode(&self, image: &RgbImage) -> Result<(MolmoInputs, EncodedImage)> {
         let prepared = self.processor.process_image(image)?;
-        let encoded = self.model.encode_image(&inputs::image_inputs(&prepared, self.model.device())?)?;
+        let encoded = self
+            .model
+            .encode_image(&inputs::image_inputs(&prepared, self.model.device())?)?;
         Ok((prepared, encoded))
     }
 
     /// Answers `prompt` (the user message) about `image`, or text-only without one.
-    pub fn generate(&self, image: Option<&RgbImage>, prompt: &str, cfg: &GenerationConfig) -> Result<GenerateOutput> {
+    pub fn generate(
+        &self,
+        image: Option<&RgbImage>,
+        prompt: &str,
+        cfg: &GenerationConfig,
+    ) -> Result<GenerateOutput> {
         match image {
             Some(img) => {
                 let (prepared, encoded) = self.encode(img)?;
-                Ok(self.generate_many(&prepared, &encoded, &[prompt], cfg)?.remove(0))
+                Ok(self
+                    .generate_many(&prepared, &encoded, &[prompt], cfg)?
+                    .remove(0))
             }
             None => {
                 let ids = self.processor.text_ids(prompt)?;
@@ -72,12 +81,21 @@ impl MolmoRunner {
         prompts: &[&str],
         cfg: &GenerationConfig,
     ) -> Result<Vec<GenerateOutput>> {
-        let ids = prompts.iter().map(|p| self.processor.with_prompt(prepared, p)).collect::<graspmolmo_data::Result<Vec<_>>>()?;
+        let ids = prompts
+            .iter()
+            .map(|p| self.processor.with_prompt(prepared, p))
+            .collect::<graspmolmo_data::Result<Vec<_>>>()?;
         let gens = self.model.generate_many(&ids, Some(encoded), cfg)?;
-        gens.into_iter().map(|g| self.output(g.tokens, Some(prepared.image_size))).collect()
+        gens.into_iter()
+            .map(|g| self.output(g.tokens, Some(prepared.image_size)))
+            .collect()
     }
 
-    fn output(&self, token_ids: Vec<u32>, image_size: Option<(usize, usize)>) -> Result<GenerateOutput> {
+    fn output(
+        &self,
+        token_ids: Vec<u32>,
+        image_size: Option<(usize, usize)>,
+    ) -> Result<GenerateOutput> {
         let text = self.processor.tokenizer.decode(&token_ids, true)?;
         let points = parse_points(&text)
             .into_iter()
@@ -90,6 +108,10 @@ impl MolmoRunner {
                 }),
             })
             .collect();
-        Ok(GenerateOutput { token_ids, text, points })
+        Ok(GenerateOutput {
+            token_ids,
+            text,
+            points,
+        })
     }
 }

@@ -7,15 +7,31 @@ pub enum ModelError {
     #[error("cannot read config {path}: {reason}")]
     Config { path: PathBuf, reason: String },
     #[error("unsupported config: {field} = {value} ({why})")]
-    Unsupported { field: &'static str, value: String, why: &'static str },
+    Unsupported {
+        field: &'static str,
+        value: String,
+        why: &'static str,
+    },
     #[error("{what} has shape {found:?}, expected {expected}")]
-    Shape { what: &'static str, found: Vec<usize>, expected: String },
+    Shape {
+        what: &'static str,
+        found: Vec<usize>,
+        expected: String,
+    },
     #[error("image_input_idx entry {entry} is {value}, past the sequence of length {seq_len}")]
-    ImageIndexOutOfRange { entry: usize, value: i64, seq_len: usize },
+    ImageIndexOutOfRange {
+        entry: usize,
+        value: i64,
+        seq_len: usize,
+    },
     #[error("image_input_idx position {value} is used twice")]
     ImageIndexDuplicate { value: i64 },
     #[error("token id {id} at position {position} is outside the embedding table of {rows} rows")]
-    TokenOutOfRange { id: u32, position: usize, rows: usize },
+    TokenOutOfRange {
+        id: u32,
+        position: usize,
+        rows: usize,
+    },
     #[error("sequence of {len} positions exceeds max_position_embeddings = {max}")]
     TooLong { len: usize, max: usize },
     #[error("empty prompt: at least one token is needed")]

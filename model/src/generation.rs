@@ -13,7 +13,11 @@ pub enum Sampling {
     /// Argmax; the first maximum wins on ties, as in PyTorch.
     Greedy,
     /// Softmax at `temperature` restricted to the smallest set of tokens whose mass reaches `top_p`.
-    TopP { temperature: f64, top_p: f64, seed: u64 },
+    TopP {
+        temperature: f64,
+        top_p: f64,
+        seed: u64,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -26,7 +30,11 @@ pub struct GenerationConfig {
 impl Default for GenerationConfig {
     /// GraspMolmo's settings: greedy, up to 256 new tokens, stop at `<|endoftext|>`.
     fn default() -> Self {
-        Self { max_new_tokens: 256, sampling: Sampling::Greedy, stop_tokens: vec![EOS_TOKEN] }
+        Self {
+            max_new_tokens: 256,
+            sampling: Sampling::Greedy,
+            stop_tokens: vec![EOS_TOKEN],
+        }
     }
 }
 
@@ -59,7 +67,11 @@ pub fn argmax(logits: &[f32]) -> u32 {
 
 fn sample_top_p(logits: &[f32], temperature: f64, top_p: f64, rng: &mut StdRng) -> u32 {
     let t = temperature as f32;
-    let max = logits.iter().copied().filter(|v| v.is_finite()).fold(f32::NEG_INFINITY, f32::max);
+    let max = logits
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(f32::NEG_INFINITY, f32::max);
     let mut probs: Vec<(u32, f32)> = logits
         .iter()
         .enumerate()
@@ -91,12 +103,19 @@ fn sample_top_p(logits: &[f32], temperature: f64, top_p: f64, rng: &mut StdRng) 
 
 impl GenerationConfig {
     fn check(&self) -> Result<()> {
-        if let Sampling::TopP { temperature, top_p, .. } = self.sampling {
+        if let Sampling::TopP {
+            temperature, top_p, ..
+        } = self.sampling
+        {
             if !(temperature > 0.0 && temperature.is_finite()) {
-                return Err(ModelError::Generation(format!("temperature must be > 0, got {temperature}")));
+                return Err(ModelError::Generation(format!(
+                    "temperature must be > 0, got {temperature}"
+                )));
             }
             if !(top_p > 0.0 && top_p <= 1.0) {
-                return Err(ModelError::Generation(format!("top_p must be in (0, 1], got {top_p}")));
+                return Err(ModelError::Generation(format!(
+                    "top_p must be in (0, 1], got {top_p}"
+                )));
             }
         }
         Ok(())
@@ -105,7 +124,12 @@ impl GenerationConfig {
 
 impl Molmo {
     /// Generates a continuation of `prompt` (token ids, BOS included); `image` is injected at prefill.
-    pub fn generate(&self, prompt: &[u32], image: Option<&EncodedImage>, cfg: &GenerationConfig) -> Result<Generation> {
+    pub fn generate(
+        &self,
+        prompt: &[u32],
+        image: Option<&EncodedImage>,
+        cfg: &GenerationConfig,
+    ) -> Result<Generation> {
         cfg.check()?;
         let mut rng = match cfg.sampling {
             Sampling::TopP { seed, .. } => StdRng::seed_from_u64(seed),
@@ -114,21 +138,32 @@ impl Molmo {
         let mut cache = self.new_cache();
         let mut tokens = Vec::new();
         if cfg.max_new_tokens == 0 {
-            return Ok(Generation { tokens, stop: StopReason::MaxNewTokens });
+            return Ok(Generation {
+                tokens,
+                stop: StopReason::MaxNewTokens,
+            });
         }
         let mut logits = self.forward(&[prompt.to_vec()], image, &mut cache)?;
         loop {
             let row: Vec<f32> = logits.squeeze(0)?.to_vec1()?;
             let next = match cfg.sampling {
                 Sampling::Greedy => argmax(&row),
-                Sampling::TopP { temperature, top_p, .. } => sample_top_p(&row, temperature, top_p, &mut rng),
+                Sampling::TopP {
+                    temperature, top_p, ..
+                } => sample_top_p(&row, temperature, top_p, &mut rng),
             };
             tokens.push(next);
             if cfg.stop_tokens.contains(&next) {
-                return Ok(Generation { tokens, stop: StopReason::StopToken });
+                return Ok(Generation {
+                    tokens,
+                    stop: StopReason::StopToken,
+                });
             }
             if tokens.len() >= cfg.max_new_tokens {
-                return Ok(Generation { tokens, stop: StopReason::MaxNewTokens });
+                return Ok(Generation {
+                    tokens,
+                    stop: StopReason::MaxNewTokens,
+                });
             }
             logits = self.forward(&[vec![next]], None, &mut cache)?;
         }
@@ -142,6 +177,9 @@ impl Molmo {
         image: Option<&EncodedImage>,
         cfg: &GenerationConfig,
     ) -> Result<Vec<Generation>> {
-        prompts.iter().map(|p| self.generate(p, image, cfg)).collect()
+        prompts
+            .iter()
+            .map(|p| self.generate(p, image, cfg))
+            .collect()
     }
 }

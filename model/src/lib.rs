@@ -8,7 +8,7 @@ pub mod loading;
 pub mod molmo;
 
 pub use error::ModelError;
-pub use generation::{GenerationConfig, Generation, Sampling, StopReason};
+pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
 
 pub type Result<T> = std::result::Result<T, ModelError>;

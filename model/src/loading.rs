@@ -25,7 +25,12 @@ impl Molmo {
     }
 
     /// Validates `ckpt` against `cfg` (one error listing every problem), then builds the model.
-    pub fn from_checkpoint(cfg: &Config, ckpt: Checkpoint, dtype: DType, device: &Device) -> Result<Self> {
+    pub fn from_checkpoint(
+        cfg: &Config,
+        ckpt: Checkpoint,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
         ckpt.validate(&expected_tensors(cfg)?)?;
         Molmo::new(cfg, ckpt.into_var_builder(dtype, device))
     }

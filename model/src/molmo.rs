@@ -150,18 +150,25 @@ impl Config {
     /// Reads and checks a `config.json`; errors name the file and the field.
     pub fn from_file(path: impl AsRef<std::path::Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ModelError::Config { path: path.to_path_buf(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::Config {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
         Self::from_json(&text).map_err(|e| match e {
-            ModelError::Config { reason, .. } => ModelError::Config { path: path.to_path_buf(), reason },
+            ModelError::Config { reason, .. } => ModelError::Config {
+                path: path.to_path_buf(),
+                reason,
+            },
             other => other,
         })
     }
 
     /// Parses `config.json` text and resolves the vision settings.
     pub fn from_json(text: &str) -> Result<Self> {
-        let cfg: Config = serde_json::from_str(text)
-            .map_err(|e| ModelError::Config { path: "<config.json>".into(), reason: e.to_string() })?;
+        let cfg: Config = serde_json::from_str(text).map_err(|e| ModelError::Config {
+            path: "<config.json>".into(),
+            reason: e.to_string(),
+        })?;
         cfg.resolve()
     }
 
@@ -170,7 +177,9 @@ impl Config {
         if let Some(o) = &self.vision_backbone_override {
             v.image_emb_dim = o.image_emb_dim.unwrap_or(v.image_emb_dim);
             v.image_num_heads = o.image_num_heads.unwrap_or(v.image_num_heads);
-            v.image_num_key_value_heads = o.image_num_key_value_heads.unwrap_or(v.image_num_key_value_heads);
+            v.image_num_key_value_heads = o
+                .image_num_key_value_heads
+                .unwrap_or(v.image_num_key_value_heads);
             v.image_num_layers = o.image_num_layers.unwrap_or(v.image_num_layers);
             v.image_head_dim = o.image_head_dim.unwrap_or(v.image_head_dim);
             v.image_mlp_dim = o.image_mlp_dim.unwrap_or(v.image_mlp_dim);
@@ -181,23 +190,40 @@ impl Config {
     }
 
     fn check(&self) -> Result<()> {
-        let unsupported = |field, value: String, why| Err(ModelError::Unsupported { field, value, why });
+        let unsupported =
+            |field, value: String, why| Err(ModelError::Unsupported { field, value, why });
         if let Some(t) = &self.layer_norm_type {
             if t != "rms" {
                 return unsupported("layer_norm_type", t.clone(), "Molmo-7B-D uses RMSNorm");
             }
         }
         if self.attention_layer_norm {
-            return unsupported("attention_layer_norm", "true".into(), "q/k norms are not implemented");
+            return unsupported(
+                "attention_layer_norm",
+                "true".into(),
+                "q/k norms are not implemented",
+            );
         }
         if self.clip_qkv.is_some() {
-            return unsupported("clip_qkv", format!("{:?}", self.clip_qkv), "qkv clamping is not implemented");
+            return unsupported(
+                "clip_qkv",
+                format!("{:?}", self.clip_qkv),
+                "qkv clamping is not implemented",
+            );
         }
         if self.norm_after {
-            return unsupported("norm_after", "true".into(), "only pre-norm blocks are implemented");
+            return unsupported(
+                "norm_after",
+                "true".into(),
+                "only pre-norm blocks are implemented",
+            );
         }
         if self.weight_tying {
-            return unsupported("weight_tying", "true".into(), "Molmo-7B-D has an untied output head");
+            return unsupported(
+                "weight_tying",
+                "true".into(),
+                "Molmo-7B-D has an untied output head",
+            );
         }
         if self.num_attention_heads == 0
             || self.num_key_value_heads == 0
@@ -206,15 +232,26 @@ impl Config {
         {
             return unsupported(
                 "num_attention_heads",
-                format!("{} (kv {}, hidden {})", self.num_attention_heads, self.num_key_value_heads, self.hidden_size),
+                format!(
+                    "{} (kv {}, hidden {})",
+                    self.num_attention_heads, self.num_key_value_heads, self.hidden_size
+                ),
                 "hidden_size must split into heads and heads into KV groups",
             );
         }
         if self.head_dim() % 2 != 0 {
-            return unsupported("hidden_size", self.hidden_size.to_string(), "RoPE needs an even head_dim");
+            return unsupported(
+                "hidden_size",
+                self.hidden_size.to_string(),
+                "RoPE needs an even head_dim",
+            );
         }
         if self.intermediate_size % 2 != 0 {
-            return unsupported("intermediate_size", self.intermediate_size.to_string(), "the fused SwiGLU needs an even width");
+            return unsupported(
+                "intermediate_size",
+                self.intermediate_size.to_string(),
+                "the fused SwiGLU needs an even width",
+            );
         }
         let v = &self.vision;
         if v.image_num_heads == 0
@@ -283,7 +320,9 @@ fn repeat_kv(x: Tensor, n: usize) -> candle_core::Result<Tensor> {
         return Ok(x);
     }
     let (b, h, l, d) = x.dims4()?;
-    x.unsqueeze(2)?.expand((b, h, n, l, d))?.reshape((b, h * n, l, d))
+    x.unsqueeze(2)?
+        .expand((b, h, n, l, d))?
+        .reshape((b, h * n, l, d))
 }
 
 /// Multi-head attention with biases used by the ViT blocks and the pooling layer; q/k/v and the
@@ -325,7 +364,10 @@ impl VitAttention {
         let (n, lq, _) = q_in.dims3()?;
         let lk = kv_in.dim(1)?;
         let split = |x: Tensor, h: usize, l: usize| -> candle_core::Result<Tensor> {
-            x.reshape((n, l, h, self.head_dim))?.transpose(1, 2)?.to_dtype(DType::F32)?.contiguous()
+            x.reshape((n, l, h, self.head_dim))?
+                .transpose(1, 2)?
+                .to_dtype(DType::F32)?
+                .contiguous()
         };
         let q = split(self.wq.forward(q_in)?, self.heads, lq)?;
         let k = split(self.wk.forward(kv_in)?, self.kv_heads, lk)?;
@@ -335,7 +377,11 @@ impl VitAttention {
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let att = (q.matmul(&k.t()?)? * scale)?;
         let att = candle_nn::ops::softmax_last_dim(&att)?;
-        let out = att.matmul(&v)?.to_dtype(dtype)?.transpose(1, 2)?.reshape((n, lq, self.heads * self.head_dim))?;
+        let out = att.matmul(&v)?.to_dtype(dtype)?.transpose(1, 2)?.reshape((
+            n,
+            lq,
+            self.heads * self.head_dim,
+        ))?;
         self.wo.forward(&out)
     }
 }
@@ -409,7 +455,11 @@ impl VisionTransformer {
         let (n, _, _) = crops.dims3()?;
         let x = self.patch_embedding.forward(crops)?;
         let e = x.dim(2)?;
-        let cls = self.class_embedding.reshape((1, 1, e))?.expand((n, 1, e))?.to_dtype(x.dtype())?;
+        let cls = self
+            .class_embedding
+            .reshape((1, 1, e))?
+            .expand((n, 1, e))?
+            .to_dtype(x.dtype())?;
         let x = Tensor::cat(&[&cls, &x], 1)?;
         let x = x.broadcast_add(&self.positional_embedding.unsqueeze(0)?)?;
         let mut x = self.pre_ln.forward(&x)?;
@@ -442,10 +492,18 @@ pub struct ImageInputs {
 
 impl ImageInputs {
     /// Builds batch-1 inputs from unbatched processor arrays, checking their shapes.
-    pub fn single(images: Tensor, image_masks: Option<Tensor>, image_input_idx: &[i64]) -> Result<Self> {
+    pub fn single(
+        images: Tensor,
+        image_masks: Option<Tensor>,
+        image_input_idx: &[i64],
+    ) -> Result<Self> {
         let images = images.unsqueeze(0)?;
         let image_masks = image_masks.map(|m| m.unsqueeze(0)).transpose()?;
-        Ok(Self { images, image_masks, image_input_idx: vec![image_input_idx.to_vec()] })
+        Ok(Self {
+            images,
+            image_masks,
+            image_input_idx: vec![image_input_idx.to_vec()],
+        })
     }
 }
 
@@ -532,17 +590,23 @@ impl VisionBackbone {
         let feats = self.vit_features(images)?.narrow(2, 1, np)?;
         let dtype = feats.dtype();
         // Crops made only of -1 (batch padding) contribute nothing.
-        let all_minus_one = images.eq(-1f64)?.to_dtype(DType::F32)?.mean_keepdim(3)?.mean_keepdim(2)?;
+        let all_minus_one = images
+            .eq(-1f64)?
+            .to_dtype(DType::F32)?
+            .mean_keepdim(3)?
+            .mean_keepdim(2)?;
         let keep = all_minus_one.lt(1f64)?.to_dtype(dtype)?; // [B, T, 1, 1]
         let mut feats = feats.broadcast_mul(&keep)?;
         if let Some(m) = masks {
             let m = m.to_dtype(DType::F32)?;
             let all_pad = m.eq(0f64)?.to_dtype(DType::F32)?;
-            let partial = (m.lt(1f64)?.to_dtype(DType::F32)? * m.ne(0f64)?.to_dtype(DType::F32)?)?;
+            let partial =
+                (m.lt(1f64)?.to_dtype(DType::F32)? * m.ne(0f64)?.to_dtype(DType::F32)?)?;
             let pe = self.pad_embed.to_dtype(DType::F32)?;
-            let add = all_pad.unsqueeze(3)?.broadcast_mul(&pe.i(0)?)?.broadcast_add(
-                &partial.unsqueeze(3)?.broadcast_mul(&pe.i(1)?)?,
-            )?;
+            let add = all_pad
+                .unsqueeze(3)?
+                .broadcast_mul(&pe.i(0)?)?
+                .broadcast_add(&partial.unsqueeze(3)?.broadcast_mul(&pe.i(1)?)?)?;
             feats = (feats.to_dtype(DType::F32)? + add)?.to_dtype(dtype)?;
         }
         let _ = t;
@@ -557,7 +621,9 @@ impl VisionBackbone {
         let (gh, gw) = (g.div_ceil(ph) * ph, g.div_ceil(pw) * pw);
         let mut x = feats.reshape((b * t, g, g, c))?;
         if gh != g || gw != g {
-            x = x.pad_with_zeros(1, 0, gh - g)?.pad_with_zeros(2, 0, gw - g)?;
+            x = x
+                .pad_with_zeros(1, 0, gh - g)?
+                .pad_with_zeros(2, 0, gw - g)?;
         }
         let (rh, rw) = (gh / ph, gw / pw);
         let windows = x
@@ -589,7 +655,10 @@ struct RmsNorm {
 
 impl RmsNorm {
     fn new(size: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self { weight: vb.get(size, "weight")?, eps })
+        Ok(Self {
+            weight: vb.get(size, "weight")?,
+            eps,
+        })
     }
 }
 
@@ -601,7 +670,9 @@ impl Module for RmsNorm {
         }
         let xf = x.to_dtype(DType::F32)?;
         let ms = xf.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = xf.broadcast_div(&(ms + self.eps)?.sqrt()?)?.to_dtype(dtype)?;
+        let normed = xf
+            .broadcast_div(&(ms + self.eps)?.sqrt()?)?
+            .to_dtype(dtype)?;
         normed.broadcast_mul(&self.weight)
     }
 }
@@ -617,7 +688,9 @@ impl Rotary {
     fn new(cfg: &Config, device: &Device) -> candle_core::Result<Self> {
         let d = cfg.head_dim();
         let theta = cfg.rope_theta as f32;
-        let inv: Vec<f32> = (0..d / 2).map(|i| 1.0 / theta.powf((2 * i) as f32 / d as f32)).collect();
+        let inv: Vec<f32> = (0..d / 2)
+            .map(|i| 1.0 / theta.powf((2 * i) as f32 / d as f32))
+            .collect();
         let n = cfg.max_position_embeddings;
         let mut freqs = Vec::with_capacity(n * d / 2);
         for p in 0..n {
@@ -626,7 +699,10 @@ impl Rotary {
             }
         }
         let freqs = Tensor::from_vec(freqs, (n, d / 2), device)?;
-        Ok(Self { cos: freqs.cos()?, sin: freqs.sin()? })
+        Ok(Self {
+            cos: freqs.cos()?,
+            sin: freqs.sin()?,
+        })
     }
 
     /// Rotates `x` [B, H, L, D] at positions `start..start + L` in f32.
@@ -635,7 +711,8 @@ impl Rotary {
         let cos = self.cos.narrow(0, start, l)?;
         let sin = self.sin.narrow(0, start, l)?;
         let dtype = x.dtype();
-        candle_nn::rotary_emb::rope(&x.to_dtype(DType::F32)?.contiguous()?, &cos, &sin)?.to_dtype(dtype)
+        candle_nn::rotary_emb::rope(&x.to_dtype(DType::F32)?.contiguous()?, &cos, &sin)?
+            .to_dtype(dtype)
     }
 }
 
@@ -690,7 +767,10 @@ impl DecoderBlock {
         let h = self.attn_norm.forward(x)?;
         let qkv = self.att_proj.forward(&h)?;
         let heads = |off: usize, n: usize| -> candle_core::Result<Tensor> {
-            qkv.narrow(2, off * hd, n * hd)?.reshape((b, l, n, hd))?.transpose(1, 2)?.contiguous()
+            qkv.narrow(2, off * hd, n * hd)?
+                .reshape((b, l, n, hd))?
+                .transpose(1, 2)?
+                .contiguous()
         };
         let q = rotary.apply(&heads(0, nh)?, start)?;
         let k = rotary.apply(&heads(nh, nkv)?, start)?;
@@ -708,13 +788,28 @@ impl DecoderBlock {
         let mut att = (q.matmul(&k.t()?)? * scale)?;
         if l > 1 {
             let mask: Vec<f32> = (0..l)
-                .flat_map(|i| (0..lk).map(move |j| if j > start + i { f32::NEG_INFINITY } else { 0.0 }))
+                .flat_map(|i| {
+                    (0..lk).map(move |j| {
+                        if j > start + i {
+                            f32::NEG_INFINITY
+                        } else {
+                            0.0
+                        }
+                    })
+                })
                 .collect();
             let mask = Tensor::from_vec(mask, (l, lk), x.device())?.to_dtype(att.dtype())?;
-            att = att.reshape((b, nkv, rep, l, lk))?.broadcast_add(&mask)?.reshape((b, nkv, rep * l, lk))?;
+            att = att
+                .reshape((b, nkv, rep, l, lk))?
+                .broadcast_add(&mask)?
+                .reshape((b, nkv, rep * l, lk))?;
         }
         let att = candle_nn::ops::softmax_last_dim(&att)?;
-        let out = att.matmul(&v)?.reshape((b, nh, l, hd))?.transpose(1, 2)?.reshape((b, l, nh * hd))?;
+        let out = att
+            .matmul(&v)?
+            .reshape((b, nh, l, hd))?
+            .transpose(1, 2)?
+            .reshape((b, l, nh * hd))?;
         let x = (x + self.attn_out.forward(&out)?)?;
         let h = self.ff_norm.forward(&x)?;
         let u = self.ff_proj.forward(&h)?;
@@ -733,7 +828,10 @@ pub struct KvCache {
 
 impl KvCache {
     pub fn new(num_layers: usize) -> Self {
-        Self { layers: vec![None; num_layers], len: 0 }
+        Self {
+            layers: vec![None; num_layers],
+            len: 0,
+        }
     }
     /// Positions already in the cache (the position of the next token).
     pub fn len(&self) -> usize {
@@ -776,7 +874,9 @@ impl Molmo {
         Ok(Self {
             vision: VisionBackbone::new(cfg, vb.pp("vision_backbone"))?,
             embedding: t.pp("wte").get((cfg.embedding_size, h), "embedding")?,
-            new_embedding: t.pp("wte").get((cfg.additional_vocab_size, h), "new_embedding")?,
+            new_embedding: t
+                .pp("wte")
+                .get((cfg.additional_vocab_size, h), "new_embedding")?,
             blocks,
             ln_f: RmsNorm::new(h, cfg.layer_norm_eps, t.pp("ln_f"))?,
             lm_head: linear_no_bias(h, cfg.vocab_size, t.pp("ff_out"))?,
@@ -812,10 +912,15 @@ impl Molmo {
     fn check_index(&self, inputs: &ImageInputs) -> Result<usize> {
         let (b, t) = (inputs.images.dim(0)?, inputs.images.dim(1)?);
         let per = self.cfg.vision.pooled_per_crop();
-        if inputs.image_input_idx.len() != b || inputs.image_input_idx.iter().any(|r| r.len() != t * per) {
+        if inputs.image_input_idx.len() != b
+            || inputs.image_input_idx.iter().any(|r| r.len() != t * per)
+        {
             return Err(ModelError::Shape {
                 what: "image_input_idx",
-                found: vec![inputs.image_input_idx.len(), inputs.image_input_idx.first().map_or(0, |r| r.len())],
+                found: vec![
+                    inputs.image_input_idx.len(),
+                    inputs.image_input_idx.first().map_or(0, |r| r.len()),
+                ],
                 expected: format!("[{b}, {t} x {per}] (batch, crops x pooled cells)"),
             });
         }
@@ -825,7 +930,9 @@ impl Molmo {
     /// Pooled (pre-projector) features of every cell: [B, T, 144, E].
     pub fn pooled_features(&self, inputs: &ImageInputs) -> Result<Tensor> {
         let images = inputs.images.to_dtype(self.dtype)?;
-        let feats = self.vision.padded_features(&images, inputs.image_masks.as_ref())?;
+        let feats = self
+            .vision
+            .padded_features(&images, inputs.image_masks.as_ref())?;
         self.vision.pool(&feats)
     }
 
@@ -848,7 +955,10 @@ impl Molmo {
         let mut positions = Vec::with_capacity(b);
         let mut kept = None;
         for (bi, idx) in inputs.image_input_idx.iter().enumerate() {
-            let cells: Vec<u32> = (0..idx.len()).filter(|&k| idx[k] >= 0).map(|k| k as u32).collect();
+            let cells: Vec<u32> = (0..idx.len())
+                .filter(|&k| idx[k] >= 0)
+                .map(|k| k as u32)
+                .collect();
             if let Some(n) = kept {
                 if n != cells.len() {
                     return Err(ModelError::Shape {
@@ -868,16 +978,21 @@ impl Molmo {
                 if !seen.insert(v) {
                     return Err(ModelError::ImageIndexDuplicate { value: v });
                 }
-                pos.push(u32::try_from(v).map_err(|_| ModelError::ImageIndexOutOfRange {
-                    entry: k as usize,
-                    value: v,
-                    seq_len: u32::MAX as usize,
-                })?);
+                pos.push(
+                    u32::try_from(v).map_err(|_| ModelError::ImageIndexOutOfRange {
+                        entry: k as usize,
+                        value: v,
+                        seq_len: u32::MAX as usize,
+                    })?,
+                );
             }
             positions.push(pos);
         }
         let features = self.vision.project(&Tensor::stack(&rows, 0)?)?;
-        Ok(EncodedImage { features, positions })
+        Ok(EncodedImage {
+            features,
+            positions,
+        })
     }
 
     /// Token embeddings [B, L, hidden] from the concatenated table (`embedding` + `new_embedding`).
@@ -902,7 +1017,11 @@ impl Molmo {
             }
             for (p, &id) in row.iter().enumerate() {
                 if id as usize >= rows {
-                    return Err(ModelError::TokenOutOfRange { id, position: p, rows });
+                    return Err(ModelError::TokenOutOfRange {
+                        id,
+                        position: p,
+                        rows,
+                    });
                 }
                 lo.push(id.min(base - 1));
                 hi.push(id.saturating_sub(base));
@@ -910,10 +1029,16 @@ impl Molmo {
             }
         }
         let dev = &self.device;
-        let lo = self.embedding.index_select(&Tensor::from_vec(lo, b * l, dev)?, 0)?;
-        let hi = self.new_embedding.index_select(&Tensor::from_vec(hi, b * l, dev)?, 0)?;
+        let lo = self
+            .embedding
+            .index_select(&Tensor::from_vec(lo, b * l, dev)?, 0)?;
+        let hi = self
+            .new_embedding
+            .index_select(&Tensor::from_vec(hi, b * l, dev)?, 0)?;
         let mask = Tensor::from_vec(is_hi, (b * l, 1), dev)?.broadcast_as(lo.shape())?;
-        Ok(mask.where_cond(&hi, &lo)?.reshape((b, l, self.cfg.hidden_size))?)
+        Ok(mask
+            .where_cond(&hi, &lo)?
+            .reshape((b, l, self.cfg.hidden_size))?)
     }
 
     /// Adds the encoded image features onto the embeddings at their positions.
@@ -930,7 +1055,11 @@ impl Molmo {
         for (bi, pos) in image.positions.iter().enumerate() {
             for (k, &p) in pos.iter().enumerate() {
                 if p as usize >= l {
-                    return Err(ModelError::ImageIndexOutOfRange { entry: k, value: p as i64, seq_len: l });
+                    return Err(ModelError::ImageIndexOutOfRange {
+                        entry: k,
+                        value: p as i64,
+                        seq_len: l,
+                    });
                 }
                 flat.push(bi as u32 * l as u32 + p);
             }
@@ -938,16 +1067,27 @@ impl Molmo {
         let n = flat.len();
         let idx = Tensor::from_vec(flat, n, &self.device)?;
         let src = image.features.to_dtype(embeds.dtype())?.reshape((n, h))?;
-        Ok(embeds.reshape((b * l, h))?.index_add(&idx, &src, 0)?.reshape((b, l, h))?)
+        Ok(embeds
+            .reshape((b * l, h))?
+            .index_add(&idx, &src, 0)?
+            .reshape((b, l, h))?)
     }
 
     /// Runs the decoder over `x` [B, L, hidden] continuing `cache`; returns the hidden states after
     /// `ln_f` and, when asked, the input of every block.
-    pub fn decode_hidden(&self, x: Tensor, cache: &mut KvCache, keep_block_inputs: bool) -> Result<(Tensor, Vec<Tensor>)> {
+    pub fn decode_hidden(
+        &self,
+        x: Tensor,
+        cache: &mut KvCache,
+        keep_block_inputs: bool,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
         let l = x.dim(1)?;
         let start = cache.len;
         if start + l > self.cfg.max_position_embeddings {
-            return Err(ModelError::TooLong { len: start + l, max: self.cfg.max_position_embeddings });
+            return Err(ModelError::TooLong {
+                len: start + l,
+                max: self.cfg.max_position_embeddings,
+            });
         }
         if cache.layers.len() != self.blocks.len() {
             *cache = self.new_cache();
@@ -971,7 +1111,12 @@ impl Molmo {
 
     /// One forward step: embeds `input_ids`, adds the image features (prefill only), runs the
     /// decoder continuing `cache`, and returns last-position logits [B, vocab] in f32.
-    pub fn forward(&self, input_ids: &[Vec<u32>], image: Option<&EncodedImage>, cache: &mut KvCache) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        input_ids: &[Vec<u32>],
+        image: Option<&EncodedImage>,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         let mut x = self.embed(input_ids)?;
         if let Some(img) = image {
             x = self.inject(&x, img)?;

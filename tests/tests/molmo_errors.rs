@@ -37,7 +37,10 @@ fn truncated_checkpoint_names_the_file() {
     let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
     f.set_len(len - 1000).unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(matches!(&err, ModelError::Weights(WeightsError::Corrupt { path: p, .. }) if p == &path), "{err}");
+    assert!(
+        matches!(&err, ModelError::Weights(WeightsError::Corrupt { path: p, .. }) if p == &path),
+        "{err}"
+    );
     assert!(err.to_string().contains("model.safetensors"), "{err}");
 }
 
@@ -51,11 +54,17 @@ fn corrupt_header_names_the_file() {
     }
     std::fs::write(&path, &bytes).unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(matches!(err, ModelError::Weights(WeightsError::Corrupt { .. })), "{err}");
+    assert!(
+        matches!(err, ModelError::Weights(WeightsError::Corrupt { .. })),
+        "{err}"
+    );
     // An empty file too.
     std::fs::write(&path, b"").unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(matches!(err, ModelError::Weights(WeightsError::Corrupt { .. })), "{err}");
+    assert!(
+        matches!(err, ModelError::Weights(WeightsError::Corrupt { .. })),
+        "{err}"
+    );
 }
 
 #[test]
@@ -65,25 +74,53 @@ fn missing_unexpected_and_misshapen_tensors_are_listed_together() {
     let gone = "model.transformer.blocks.1.ff_norm.weight";
     t.remove(gone).unwrap();
     let bent = "model.vision_backbone.pad_embed";
-    t.insert(bent.into(), Tensor::zeros((3, 64), DType::BF16, &Device::Cpu).unwrap());
-    t.insert("model.extra.weight".into(), Tensor::zeros(4, DType::BF16, &Device::Cpu).unwrap());
+    t.insert(
+        bent.into(),
+        Tensor::zeros((3, 64), DType::BF16, &Device::Cpu).unwrap(),
+    );
+    t.insert(
+        "model.extra.weight".into(),
+        Tensor::zeros(4, DType::BF16, &Device::Cpu).unwrap(),
+    );
     save(dir.path(), &t);
     let err = load(dir.path()).unwrap_err();
-    let ModelError::Weights(WeightsError::Mismatch(problems)) = &err else { panic!("{err}") };
+    let ModelError::Weights(WeightsError::Mismatch(problems)) = &err else {
+        panic!("{err}")
+    };
     assert_eq!(problems.len(), 3, "{err}");
-    assert!(problems.contains(&Mismatch::Missing { name: gone.into(), shape: vec![24] }));
-    assert!(problems.contains(&Mismatch::WrongShape { name: bent.into(), expected: vec![2, 64], found: vec![3, 64] }));
-    assert!(problems.contains(&Mismatch::Unexpected { name: "model.extra.weight".into(), shape: vec![4] }));
+    assert!(problems.contains(&Mismatch::Missing {
+        name: gone.into(),
+        shape: vec![24]
+    }));
+    assert!(problems.contains(&Mismatch::WrongShape {
+        name: bent.into(),
+        expected: vec![2, 64],
+        found: vec![3, 64]
+    }));
+    assert!(problems.contains(&Mismatch::Unexpected {
+        name: "model.extra.weight".into(),
+        shape: vec![4]
+    }));
     let msg = err.to_string();
-    assert!(msg.contains(gone) && msg.contains(bent) && msg.contains("model.extra.weight"), "{msg}");
+    assert!(
+        msg.contains(gone) && msg.contains(bent) && msg.contains("model.extra.weight"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn no_checkpoint_and_bad_index_are_errors() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::copy(fixture("molmo-tiny/config.json"), dir.path().join("config.json")).unwrap();
+    std::fs::copy(
+        fixture("molmo-tiny/config.json"),
+        dir.path().join("config.json"),
+    )
+    .unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(matches!(err, ModelError::Weights(WeightsError::NoCheckpoint { .. })), "{err}");
+    assert!(
+        matches!(err, ModelError::Weights(WeightsError::NoCheckpoint { .. })),
+        "{err}"
+    );
 
     // An index naming a shard that is absent.
     std::fs::write(
@@ -92,7 +129,10 @@ fn no_checkpoint_and_bad_index_are_errors() {
     )
     .unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(err.to_string().contains("model-00001-of-00002.safetensors"), "{err}");
+    assert!(
+        err.to_string().contains("model-00001-of-00002.safetensors"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -105,43 +145,84 @@ fn sharded_checkpoint_loads_like_the_single_file() {
     let mut total = 0usize;
     for (name, tensor) in t {
         total += tensor.elem_count() * 2;
-        let shard = if name.contains("vision_backbone") { "model-00001-of-00002.safetensors" } else { "model-00002-of-00002.safetensors" };
+        let shard = if name.contains("vision_backbone") {
+            "model-00001-of-00002.safetensors"
+        } else {
+            "model-00002-of-00002.safetensors"
+        };
         weight_map.insert(name.clone(), shard.into());
-        if shard.starts_with("model-00001") { a.insert(name, tensor) } else { b.insert(name, tensor) };
+        if shard.starts_with("model-00001") {
+            a.insert(name, tensor)
+        } else {
+            b.insert(name, tensor)
+        };
     }
-    candle_core::safetensors::save(&a, dir.path().join("model-00001-of-00002.safetensors")).unwrap();
-    candle_core::safetensors::save(&b, dir.path().join("model-00002-of-00002.safetensors")).unwrap();
+    candle_core::safetensors::save(&a, dir.path().join("model-00001-of-00002.safetensors"))
+        .unwrap();
+    candle_core::safetensors::save(&b, dir.path().join("model-00002-of-00002.safetensors"))
+        .unwrap();
     let index = serde_json::json!({"metadata": {"total_size": total}, "weight_map": weight_map});
-    std::fs::write(dir.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
+    std::fs::write(
+        dir.path().join("model.safetensors.index.json"),
+        index.to_string(),
+    )
+    .unwrap();
     let sharded = load(dir.path()).unwrap();
     let single = load(&fixture("molmo-tiny")).unwrap();
     let ids = vec![vec![151643u32, 2657, 25]];
     let (mut c1, mut c2) = (sharded.new_cache(), single.new_cache());
-    let l1: Vec<f32> = sharded.forward(&ids, None, &mut c1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    let l2: Vec<f32> = single.forward(&ids, None, &mut c2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let l1: Vec<f32> = sharded
+        .forward(&ids, None, &mut c1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let l2: Vec<f32> = single
+        .forward(&ids, None, &mut c2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     assert_eq!(l1, l2);
 
     // A wrong total_size is caught before loading.
-    let index = serde_json::json!({"metadata": {"total_size": total + 2}, "weight_map": weight_map});
-    std::fs::write(dir.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
+    let index =
+        serde_json::json!({"metadata": {"total_size": total + 2}, "weight_map": weight_map});
+    std::fs::write(
+        dir.path().join("model.safetensors.index.json"),
+        index.to_string(),
+    )
+    .unwrap();
     let err = load(dir.path()).unwrap_err();
-    assert!(matches!(err, ModelError::Weights(WeightsError::BadIndex { .. })), "{err}");
+    assert!(
+        matches!(err, ModelError::Weights(WeightsError::BadIndex { .. })),
+        "{err}"
+    );
 }
 
 #[test]
 fn config_without_a_required_field_names_it() {
     let dir = tiny_copy();
     let path = dir.path().join("config.json");
-    let mut cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     cfg.as_object_mut().unwrap().remove("hidden_size");
     std::fs::write(&path, cfg.to_string()).unwrap();
     let err = load(dir.path()).unwrap_err();
     assert!(matches!(err, ModelError::Config { .. }), "{err}");
     let msg = err.to_string();
-    assert!(msg.contains("hidden_size") && msg.contains("config.json"), "{msg}");
+    assert!(
+        msg.contains("hidden_size") && msg.contains("config.json"),
+        "{msg}"
+    );
 
     std::fs::write(&path, "{ not json").unwrap();
-    assert!(matches!(load(dir.path()).unwrap_err(), ModelError::Config { .. }));
+    assert!(matches!(
+        load(dir.path()).unwrap_err(),
+        ModelError::Config { .. }
+    ));
 }
 
 #[test]
@@ -154,18 +235,36 @@ fn bad_image_inputs_are_typed_errors() {
     let images = Tensor::zeros((1, 576, 500), DType::F32, &dev).unwrap();
     let inputs = ImageInputs::single(images, None, &[-100; 144]).unwrap();
     let err = model.encode_image(&inputs).unwrap_err();
-    assert!(matches!(err, ModelError::Shape { what: "images", .. }), "{err}");
+    assert!(
+        matches!(err, ModelError::Shape { what: "images", .. }),
+        "{err}"
+    );
 
     // Masks that do not match the images.
     let images = Tensor::zeros((1, 576, 588), DType::F32, &dev).unwrap();
     let masks = Tensor::ones((2, 576), DType::F32, &dev).unwrap();
     let inputs = ImageInputs::single(images.clone(), Some(masks), &[-100; 144]).unwrap();
     let err = model.encode_image(&inputs).unwrap_err();
-    assert!(matches!(err, ModelError::Shape { what: "image_masks", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            ModelError::Shape {
+                what: "image_masks",
+                ..
+            }
+        ),
+        "{err}"
+    );
 
     // An index list of the wrong length.
     let inputs = ImageInputs::single(images.clone(), None, &[2; 10]).unwrap();
-    assert!(matches!(model.encode_image(&inputs).unwrap_err(), ModelError::Shape { what: "image_input_idx", .. }));
+    assert!(matches!(
+        model.encode_image(&inputs).unwrap_err(),
+        ModelError::Shape {
+            what: "image_input_idx",
+            ..
+        }
+    ));
 
     // An image_input_idx entry past the sequence.
     let mut idx = vec![-100i64; 144];
@@ -174,18 +273,48 @@ fn bad_image_inputs_are_typed_errors() {
     let inputs = ImageInputs::single(images.clone(), None, &idx).unwrap();
     let encoded = model.encode_image(&inputs).unwrap();
     let mut cache = model.new_cache();
-    let err = model.forward(std::slice::from_ref(&ids), Some(&encoded), &mut cache).unwrap_err();
-    assert!(matches!(err, ModelError::ImageIndexOutOfRange { value: 5000, seq_len: 5, .. }), "{err}");
+    let err = model
+        .forward(std::slice::from_ref(&ids), Some(&encoded), &mut cache)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ModelError::ImageIndexOutOfRange {
+                value: 5000,
+                seq_len: 5,
+                ..
+            }
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("5000"));
 
     // The same position twice.
     idx[1] = 2;
     let inputs = ImageInputs::single(images, None, &idx).unwrap();
-    assert!(matches!(model.encode_image(&inputs).unwrap_err(), ModelError::ImageIndexDuplicate { value: 2 }));
+    assert!(matches!(
+        model.encode_image(&inputs).unwrap_err(),
+        ModelError::ImageIndexDuplicate { value: 2 }
+    ));
 
     // Token ids outside the table, and an empty prompt.
     let mut cache = model.new_cache();
-    let err = model.forward(&[vec![151643, 160000]], None, &mut cache).unwrap_err();
-    assert!(matches!(err, ModelError::TokenOutOfRange { id: 160000, position: 1, .. }), "{err}");
-    assert!(matches!(model.forward(&[vec![]], None, &mut cache).unwrap_err(), ModelError::EmptyPrompt));
+    let err = model
+        .forward(&[vec![151643, 160000]], None, &mut cache)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ModelError::TokenOutOfRange {
+                id: 160000,
+                position: 1,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(matches!(
+        model.forward(&[vec![]], None, &mut cache).unwrap_err(),
+        ModelError::EmptyPrompt
+    ));
 }

@@ -14,15 +14,26 @@ fn load_model() -> Molmo {
 }
 
 fn load(rel: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture(rel), &Device::Cpu).unwrap_or_else(|e| panic!("{rel}: {e}"))
+    candle_core::safetensors::load(fixture(rel), &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{rel}: {e}"))
 }
 
 fn f32s(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }
 
 fn i64s(t: &Tensor) -> Vec<i64> {
-    t.to_dtype(DType::I64).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    t.to_dtype(DType::I64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }
 
 fn u32s(t: &Tensor) -> Vec<u32> {
@@ -35,27 +46,54 @@ fn check_logits(model: &Molmo, hidden: &Tensor, refs: &HashMap<String, Tensor>, 
     let positions = i64s(&refs["logits_positions"]);
     let expected = &refs["logits_at_positions"];
     for (k, &p) in positions.iter().enumerate() {
-        let ours = model.logits(&hidden.i((.., p as usize..p as usize + 1)).unwrap()).unwrap();
-        assert_close(&format!("{what} logits at {p}"), &f32s(&ours), &f32s(&expected.i(k).unwrap()), TOL);
+        let ours = model
+            .logits(&hidden.i((.., p as usize..p as usize + 1)).unwrap())
+            .unwrap();
+        assert_close(
+            &format!("{what} logits at {p}"),
+            &f32s(&ours),
+            &f32s(&expected.i(k).unwrap()),
+            TOL,
+        );
     }
     let top_v = refs["logits_top10_values"].to_vec2::<f32>().unwrap();
-    let top_i = refs["logits_top10_ids"].to_dtype(DType::I64).unwrap().to_vec2::<i64>().unwrap();
+    let top_i = refs["logits_top10_ids"]
+        .to_dtype(DType::I64)
+        .unwrap()
+        .to_vec2::<i64>()
+        .unwrap();
     let lse = f32s(&refs["logits_logsumexp"]);
     let l = hidden.dim(1).unwrap();
     for start in (0..l).step_by(64) {
         let n = 64.min(l - start);
-        let logits = model.logits(&hidden.narrow(1, start, n).unwrap()).unwrap().squeeze(0).unwrap();
+        let logits = model
+            .logits(&hidden.narrow(1, start, n).unwrap())
+            .unwrap()
+            .squeeze(0)
+            .unwrap();
         let ours_lse = f32s(&logits.log_sum_exp(1).unwrap());
-        assert_close(&format!("{what} logsumexp {start}.."), &ours_lse, &lse[start..start + n], TOL);
+        assert_close(
+            &format!("{what} logsumexp {start}.."),
+            &ours_lse,
+            &lse[start..start + n],
+            TOL,
+        );
         let rows = logits.to_vec2::<f32>().unwrap();
         for (r, row) in rows.iter().enumerate() {
             let p = start + r;
             let scale = row.iter().fold(0f32, |m, v| m.max(v.abs()));
             for (v, &id) in top_v[p].iter().zip(&top_i[p]) {
                 let d = (row[id as usize] - v).abs();
-                assert!(d <= TOL * scale, "{what}: logit of top-10 id {id} at position {p} differs by {d}");
+                assert!(
+                    d <= TOL * scale,
+                    "{what}: logit of top-10 id {id} at position {p} differs by {d}"
+                );
             }
-            assert_eq!(argmax(row), top_i[p][0] as u32, "{what}: argmax at position {p}");
+            assert_eq!(
+                argmax(row),
+                top_i[p][0] as u32,
+                "{what}: argmax at position {p}"
+            );
         }
     }
 }
@@ -64,7 +102,11 @@ fn check_logits(model: &Molmo, hidden: &Tensor, refs: &HashMap<String, Tensor>, 
 fn image_prompt_matches_reference() {
     let outputs = read_json("molmo-tiny/outputs.json");
     let case = &outputs["image_prompt"];
-    let inputs = load(case["preprocess_fixture"].as_str().expect("preprocess_fixture"));
+    let inputs = load(
+        case["preprocess_fixture"]
+            .as_str()
+            .expect("preprocess_fixture"),
+    );
     let refs = load("molmo-tiny/image_prompt_outputs.safetensors");
     let model = load_model();
 
@@ -79,37 +121,82 @@ fn image_prompt_matches_reference() {
     .unwrap();
 
     // ViT: selected layers of the listed crops (class token dropped) and the class tokens.
-    let vit = model.vision().vit_features(&image.images).unwrap().squeeze(0).unwrap();
+    let vit = model
+        .vision()
+        .vit_features(&image.images)
+        .unwrap()
+        .squeeze(0)
+        .unwrap();
     for (k, &crop) in i64s(&refs["vit_features_crops"]).iter().enumerate() {
         let ours = vit.i(crop as usize).unwrap().narrow(0, 1, 576).unwrap();
         let want = refs["vit_selected_layers_features"].i(k).unwrap();
-        assert_close(&format!("vit features crop {crop}"), &f32s(&ours), &f32s(&want), TOL);
+        assert_close(
+            &format!("vit features crop {crop}"),
+            &f32s(&ours),
+            &f32s(&want),
+            TOL,
+        );
     }
-    assert_close("vit cls", &f32s(&vit.i((.., 0)).unwrap()), &f32s(&refs["vit_cls"]), TOL);
+    assert_close(
+        "vit cls",
+        &f32s(&vit.i((.., 0)).unwrap()),
+        &f32s(&refs["vit_cls"]),
+        TOL,
+    );
 
     let pooled = model.pooled_features(&image).unwrap();
-    assert_close("pooled features", &f32s(&pooled), &f32s(&refs["pooled_features"]), TOL);
+    assert_close(
+        "pooled features",
+        &f32s(&pooled),
+        &f32s(&refs["pooled_features"]),
+        TOL,
+    );
     let feats = model.image_features(&image).unwrap();
-    assert_close("image features", &f32s(&feats), &f32s(&refs["image_features"]), TOL);
+    assert_close(
+        "image features",
+        &f32s(&feats),
+        &f32s(&refs["image_features"]),
+        TOL,
+    );
 
     // Full forward with hidden states: input of block 0, input of block 1, final after ln_f.
     let encoded = model.encode_image(&image).unwrap();
-    let x = model.inject(&model.embed(std::slice::from_ref(&ids)).unwrap(), &encoded).unwrap();
+    let x = model
+        .inject(&model.embed(std::slice::from_ref(&ids)).unwrap(), &encoded)
+        .unwrap();
     let mut cache = model.new_cache();
     let (hidden, inputs_of_blocks) = model.decode_hidden(x, &mut cache, true).unwrap();
     let want_h = &refs["hidden_states"];
     let n_blocks = inputs_of_blocks.len();
-    for (k, h) in inputs_of_blocks.iter().enumerate().take(want_h.dim(0).unwrap() - 1) {
-        assert_close(&format!("hidden state {k}"), &f32s(h), &f32s(&want_h.i(k).unwrap()), TOL);
+    for (k, h) in inputs_of_blocks
+        .iter()
+        .enumerate()
+        .take(want_h.dim(0).unwrap() - 1)
+    {
+        assert_close(
+            &format!("hidden state {k}"),
+            &f32s(h),
+            &f32s(&want_h.i(k).unwrap()),
+            TOL,
+        );
     }
     assert!(n_blocks >= 1);
     let last = want_h.dim(0).unwrap() - 1;
-    assert_close("final hidden", &f32s(&hidden), &f32s(&want_h.i(last).unwrap()), TOL);
+    assert_close(
+        "final hidden",
+        &f32s(&hidden),
+        &f32s(&want_h.i(last).unwrap()),
+        TOL,
+    );
     check_logits(&model, &hidden, &refs, "image prompt");
 
     // Greedy with the KV cache, images at prefill only.
     let want: Vec<u32> = u32s(&refs["greedy_new_tokens"]);
-    let cfg = GenerationConfig { max_new_tokens: want.len(), stop_tokens: vec![], ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: want.len(),
+        stop_tokens: vec![],
+        ..Default::default()
+    };
     let gen = model.generate(&ids, Some(&encoded), &cfg).unwrap();
     assert_eq!(gen.tokens, want, "greedy tokens");
     assert_eq!(model.vision_encodings(), 1);
@@ -120,21 +207,44 @@ fn text_prompt_matches_reference() {
     let outputs = read_json("molmo-tiny/outputs.json");
     let case = &outputs["text_prompt"];
     let refs = load("molmo-tiny/text_prompt_outputs.safetensors");
-    let ids: Vec<u32> = case["input_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+    let ids: Vec<u32> = case["input_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
     assert_eq!(ids, u32s(&refs["input_ids"]));
     let model = load_model();
     let mut cache = model.new_cache();
     let x = model.embed(std::slice::from_ref(&ids)).unwrap();
     let (hidden, block_inputs) = model.decode_hidden(x, &mut cache, true).unwrap();
     let want_h = &refs["hidden_states"];
-    for (k, h) in block_inputs.iter().enumerate().take(want_h.dim(0).unwrap() - 1) {
-        assert_close(&format!("text hidden {k}"), &f32s(h), &f32s(&want_h.i(k).unwrap()), TOL);
+    for (k, h) in block_inputs
+        .iter()
+        .enumerate()
+        .take(want_h.dim(0).unwrap() - 1)
+    {
+        assert_close(
+            &format!("text hidden {k}"),
+            &f32s(h),
+            &f32s(&want_h.i(k).unwrap()),
+            TOL,
+        );
     }
-    assert_close("text final hidden", &f32s(&hidden), &f32s(&want_h.i(want_h.dim(0).unwrap() - 1).unwrap()), TOL);
+    assert_close(
+        "text final hidden",
+        &f32s(&hidden),
+        &f32s(&want_h.i(want_h.dim(0).unwrap() - 1).unwrap()),
+        TOL,
+    );
     check_logits(&model, &hidden, &refs, "text prompt");
 
     let want = u32s(&refs["greedy_new_tokens"]);
-    let cfg = GenerationConfig { max_new_tokens: want.len(), stop_tokens: vec![], ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: want.len(),
+        stop_tokens: vec![],
+        ..Default::default()
+    };
     assert_eq!(model.generate(&ids, None, &cfg).unwrap().tokens, want);
 }
 
@@ -142,10 +252,18 @@ fn text_prompt_matches_reference() {
 #[test]
 fn cached_decoding_equals_full_recompute() {
     let outputs = read_json("molmo-tiny/outputs.json");
-    let ids: Vec<u32> =
-        outputs["text_prompt"]["input_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+    let ids: Vec<u32> = outputs["text_prompt"]["input_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
     let model = load_model();
-    let cfg = GenerationConfig { max_new_tokens: 5, stop_tokens: vec![], ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: 5,
+        stop_tokens: vec![],
+        ..Default::default()
+    };
     let cached = model.generate(&ids, None, &cfg).unwrap().tokens;
     let mut seq = ids.clone();
     for &tok in &cached {
@@ -161,19 +279,37 @@ fn cached_decoding_equals_full_recompute() {
 #[test]
 fn several_prompts_share_one_encoding() {
     let outputs = read_json("molmo-tiny/outputs.json");
-    let inputs = load(outputs["image_prompt"]["preprocess_fixture"].as_str().unwrap());
+    let inputs = load(
+        outputs["image_prompt"]["preprocess_fixture"]
+            .as_str()
+            .unwrap(),
+    );
     let model = load_model();
     let ids = u32s(&inputs["input_ids"]);
     let idx = i64s(&inputs["image_input_idx"]);
-    let image = ImageInputs::single(inputs["images"].clone(), Some(inputs["image_masks"].clone()), &idx).unwrap();
+    let image = ImageInputs::single(
+        inputs["images"].clone(),
+        Some(inputs["image_masks"].clone()),
+        &idx,
+    )
+    .unwrap();
     let encoded = model.encode_image(&image).unwrap();
     let mut other = ids.clone();
     other.truncate(ids.len() - 3);
     other.extend([21388, 25]);
-    let cfg = GenerationConfig { max_new_tokens: 4, stop_tokens: vec![], ..Default::default() };
-    let many = model.generate_many(&[ids.clone(), other.clone()], Some(&encoded), &cfg).unwrap();
+    let cfg = GenerationConfig {
+        max_new_tokens: 4,
+        stop_tokens: vec![],
+        ..Default::default()
+    };
+    let many = model
+        .generate_many(&[ids.clone(), other.clone()], Some(&encoded), &cfg)
+        .unwrap();
     assert_eq!(model.vision_encodings(), 1);
     let want = u32s(&load("molmo-tiny/image_prompt_outputs.safetensors")["greedy_new_tokens"]);
     assert_eq!(many[0].tokens, want[..4]);
-    assert_eq!(many[1].tokens, model.generate(&other, Some(&encoded), &cfg).unwrap().tokens);
+    assert_eq!(
+        many[1].tokens,
+        model.generate(&other, Some(&encoded), &cfg).unwrap().tokens
+    );
 }

@@ -1,48 +1,87 @@
 //! Point parsing equals GraspMolmo's `parse_point` on every case of `grasp-match/grasp_cases.json`.
 
-use graspmolmo_data::points::{format_points, graspmolmo_target, grasp_description, parse_points};
+use graspmolmo_data::points::{format_points, grasp_description, graspmolmo_target, parse_points};
 use graspmolmo_data::{parse_point, Point, PointParse};
 use graspmolmo_tests::read_json;
 
 #[test]
 fn parse_cases_match_the_reference() {
     let cases = read_json("grasp-match/grasp_cases.json");
-    let list = cases["parse_point_cases"].as_array().expect("parse_point_cases");
+    let list = cases["parse_point_cases"]
+        .as_array()
+        .expect("parse_point_cases");
     assert!(!list.is_empty());
     for case in list {
         let text = case["text"].as_str().unwrap();
         let got = parse_point(text);
         let want = &case["normalized"];
         if want.is_null() {
-            assert!(matches!(got, PointParse::NoPoint | PointParse::Malformed { .. }), "{text:?}: {got:?}");
+            assert!(
+                matches!(got, PointParse::NoPoint | PointParse::Malformed { .. }),
+                "{text:?}: {got:?}"
+            );
         } else if let Some(raises) = want.get("raises") {
             match raises.as_str().unwrap() {
-                "TypeError" => assert!(matches!(got, PointParse::MissingCoordinate { .. }), "{text:?}: {got:?}"),
-                "ValueError" => assert!(matches!(got, PointParse::BadNumber { .. }), "{text:?}: {got:?}"),
+                "TypeError" => assert!(
+                    matches!(got, PointParse::MissingCoordinate { .. }),
+                    "{text:?}: {got:?}"
+                ),
+                "ValueError" => assert!(
+                    matches!(got, PointParse::BadNumber { .. }),
+                    "{text:?}: {got:?}"
+                ),
                 other => panic!("unknown exception {other}"),
             }
         } else {
             let p = got.point().unwrap_or_else(|| panic!("{text:?}: {got:?}"));
-            assert_eq!([p.x, p.y], [want[0].as_f64().unwrap(), want[1].as_f64().unwrap()], "{text:?}");
+            assert_eq!(
+                [p.x, p.y],
+                [want[0].as_f64().unwrap(), want[1].as_f64().unwrap()],
+                "{text:?}"
+            );
             let px = &case["pixels_640x480"];
             let (u, v) = p.to_pixels(640, 480);
-            assert_eq!([u, v], [px[0].as_f64().unwrap(), px[1].as_f64().unwrap()], "{text:?} pixels");
+            assert_eq!(
+                [u, v],
+                [px[0].as_f64().unwrap(), px[1].as_f64().unwrap()],
+                "{text:?} pixels"
+            );
         }
     }
 }
 
 #[test]
 fn formatting_round_trips() {
-    let target = graspmolmo_target("pour me some tea", "The grasp is on the handle", Point { x: 61.54, y: 40.6 });
+    let target = graspmolmo_target(
+        "pour me some tea",
+        "The grasp is on the handle",
+        Point { x: 61.54, y: 40.6 },
+    );
     assert!(target.ends_with(
         "\n\n<point x=\"61.5\" y=\"40.6\" alt=\"Where to grasp the object\">Where to grasp the object</point>"
     ));
-    assert_eq!(grasp_description(&target).as_deref(), Some("The grasp is on the handle"));
-    assert_eq!(parse_point(&target).point(), Some(Point { x: 61.5, y: 40.6 }));
-    let multi = format_points(&[Point { x: 30.1, y: 44.4 }, Point { x: 10.0, y: 20.5 }], "mugs", "mugs");
-    assert_eq!(multi, "<points x1=\"10.0\" y1=\"20.5\" x2=\"30.1\" y2=\"44.4\" alt=\"mugs\">mugs</points>");
+    assert_eq!(
+        grasp_description(&target).as_deref(),
+        Some("The grasp is on the handle")
+    );
+    assert_eq!(
+        parse_point(&target).point(),
+        Some(Point { x: 61.5, y: 40.6 })
+    );
+    let multi = format_points(
+        &[Point { x: 30.1, y: 44.4 }, Point { x: 10.0, y: 20.5 }],
+        "mugs",
+        "mugs",
+    );
+    assert_eq!(
+        multi,
+        "<points x1=\"10.0\" y1=\"20.5\" x2=\"30.1\" y2=\"44.4\" alt=\"mugs\">mugs</points>"
+    );
     assert_eq!(parse_points(&multi).len(), 2);
-    assert_eq!(parse_point(&format_points(&[Point { x: 1.0, y: 2.0 }], "a & <b>", "x")).point(), Some(Point { x: 1.0, y: 2.0 }));
+    assert_eq!(
+        parse_point(&format_points(&[Point { x: 1.0, y: 2.0 }], "a & <b>", "x")).point(),
+        Some(Point { x: 1.0, y: 2.0 })
+    );
 }
 
 #[test]
@@ -53,9 +92,20 @@ fn truncated_and_odd_outputs_never_panic() {
             let _ = parse_point(&full[..end]);
         }
     }
-    assert!(matches!(parse_point("<point x=\"1\" y=\"2\"></point>"), PointParse::Found { .. }));
-    assert!(matches!(parse_point("<point x=\"1\" x=\"2\" y=\"3\"></point>"), PointParse::Malformed { .. }));
-    assert!(matches!(parse_point("<point x=\"1\" y=\"2\" alt=\"&bogus;\"></point>"), PointParse::Malformed { .. }));
-    let out_of_range = parse_point("<point x=\"150\" y=\"-3\"></point>").point().unwrap();
+    assert!(matches!(
+        parse_point("<point x=\"1\" y=\"2\"></point>"),
+        PointParse::Found { .. }
+    ));
+    assert!(matches!(
+        parse_point("<point x=\"1\" x=\"2\" y=\"3\"></point>"),
+        PointParse::Malformed { .. }
+    ));
+    assert!(matches!(
+        parse_point("<point x=\"1\" y=\"2\" alt=\"&bogus;\"></point>"),
+        PointParse::Malformed { .. }
+    ));
+    let out_of_range = parse_point("<point x=\"150\" y=\"-3\"></point>")
+        .point()
+        .unwrap();
     assert!(!out_of_range.in_range());
 }

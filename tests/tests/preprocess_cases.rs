@@ -9,11 +9,17 @@ use graspmolmo_data::{Processor, ProcessorConfig, RgbImage};
 use graspmolmo_tests::{fixture, read_json};
 
 fn load(rel: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture(rel), &Device::Cpu).unwrap_or_else(|e| panic!("{rel}: {e}"))
+    candle_core::safetensors::load(fixture(rel), &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{rel}: {e}"))
 }
 
 fn flat<T: candle_core::WithDType>(t: &Tensor, dtype: DType) -> Vec<T> {
-    t.to_dtype(dtype).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    t.to_dtype(dtype)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }
 
 fn processor() -> Processor {
@@ -22,7 +28,10 @@ fn processor() -> Processor {
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -33,22 +42,53 @@ fn every_fixture_image_matches() {
     let images = cases["images"].as_object().expect("images");
     assert!(!images.is_empty());
     for (name, case) in images {
-        let img = RgbImage::open(fixture("preprocess").join(case["png"].as_str().unwrap())).unwrap();
-        assert_eq!((img.width as u64, img.height as u64), (case["width"].as_u64().unwrap(), case["height"].as_u64().unwrap()));
+        let img =
+            RgbImage::open(fixture("preprocess").join(case["png"].as_str().unwrap())).unwrap();
+        assert_eq!(
+            (img.width as u64, img.height as u64),
+            (
+                case["width"].as_u64().unwrap(),
+                case["height"].as_u64().unwrap()
+            )
+        );
         let out = proc.process(&img, prompt).unwrap();
         let want = load(&format!("preprocess/{name}.safetensors"));
         let tiling = case["tiling_rows_cols"].as_array().unwrap();
-        assert_eq!(out.tiling, (tiling[0].as_u64().unwrap() as usize, tiling[1].as_u64().unwrap() as usize), "{name} tiling");
-        assert_eq!(out.n_crops as u64, case["n_crops_including_global"].as_u64().unwrap());
+        assert_eq!(
+            out.tiling,
+            (
+                tiling[0].as_u64().unwrap() as usize,
+                tiling[1].as_u64().unwrap() as usize
+            ),
+            "{name} tiling"
+        );
+        assert_eq!(
+            out.n_crops as u64,
+            case["n_crops_including_global"].as_u64().unwrap()
+        );
 
         let ids: Vec<i64> = flat(&want["input_ids"], DType::I64);
-        assert_eq!(out.input_ids.iter().map(|&v| v as i64).collect::<Vec<_>>(), ids, "{name} input_ids");
+        assert_eq!(
+            out.input_ids.iter().map(|&v| v as i64).collect::<Vec<_>>(),
+            ids,
+            "{name} input_ids"
+        );
         let idx: Vec<i64> = flat(&want["image_input_idx"], DType::I64);
-        assert_eq!(out.image_input_idx.iter().map(|&v| v as i64).collect::<Vec<_>>(), idx, "{name} image_input_idx");
+        assert_eq!(
+            out.image_input_idx
+                .iter()
+                .map(|&v| v as i64)
+                .collect::<Vec<_>>(),
+            idx,
+            "{name} image_input_idx"
+        );
         let masks: Vec<f32> = flat(&want["image_masks"], DType::F32);
         assert_eq!(out.image_masks, masks, "{name} image_masks");
         let pixels: Vec<f32> = flat(&want["images"], DType::F32);
-        assert_eq!(want["images"].dims(), [out.n_crops, out.patches_per_crop, out.patch_dim]);
+        assert_eq!(
+            want["images"].dims(),
+            [out.n_crops, out.patches_per_crop, out.patch_dim]
+        );
         let d = max_abs_diff(&out.images, &pixels);
         assert!(d <= 1e-5, "{name} images differ by {d}");
     }
@@ -64,7 +104,9 @@ fn resize_cases_match() {
     let srcf: Vec<f32> = bytes.iter().map(|&v| v as f32 * k).collect();
     let mut n = 0;
     for (key, want) in &t {
-        let Some(size) = key.strip_prefix("resized_") else { continue };
+        let Some(size) = key.strip_prefix("resized_") else {
+            continue;
+        };
         let (oh, ow) = size.split_once('x').unwrap();
         let (oh, ow): (usize, usize) = (oh.parse().unwrap(), ow.parse().unwrap());
         let ours = resize_tf_antialias(&srcf, h, w, 3, oh, ow);
@@ -76,7 +118,12 @@ fn resize_cases_match() {
 
     let img = RgbImage::from_raw(w, h, bytes).unwrap();
     for (key, want) in &t {
-        let Some(size) = key.strip_prefix("resize_and_pad_").and_then(|k| k.strip_suffix("_image")) else { continue };
+        let Some(size) = key
+            .strip_prefix("resize_and_pad_")
+            .and_then(|k| k.strip_suffix("_image"))
+        else {
+            continue;
+        };
         let (dh, dw) = size.split_once('x').unwrap();
         let (dh, dw): (usize, usize) = (dh.parse().unwrap(), dw.parse().unwrap());
         let (ours, mask) = resize_and_pad(&img, dh, dw, &ProcessorConfig::default());

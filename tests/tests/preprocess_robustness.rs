@@ -20,26 +20,45 @@ fn png_bytes(img: image::DynamicImage) -> Vec<u8> {
 #[test]
 fn unreadable_and_empty_images_are_errors() {
     let err = RgbImage::open("/nonexistent/frame.png").unwrap_err();
-    assert!(matches!(err, DataError::Read { .. }) && err.to_string().contains("/nonexistent/frame.png"), "{err}");
+    assert!(
+        matches!(err, DataError::Read { .. }) && err.to_string().contains("/nonexistent/frame.png"),
+        "{err}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let empty = dir.path().join("empty.png");
     std::fs::write(&empty, b"").unwrap();
     let err = RgbImage::open(&empty).unwrap_err();
-    assert!(matches!(err, DataError::Image { .. }) && err.to_string().contains("empty.png"), "{err}");
+    assert!(
+        matches!(err, DataError::Image { .. }) && err.to_string().contains("empty.png"),
+        "{err}"
+    );
     let junk = dir.path().join("junk.png");
     std::fs::write(&junk, b"\x89PNG\r\n\x1a\nnot really").unwrap();
-    assert!(matches!(RgbImage::open(&junk).unwrap_err(), DataError::Image { .. }));
-    assert!(matches!(RgbImage::from_raw(0, 10, vec![]).unwrap_err(), DataError::EmptyImage { .. }));
-    assert!(matches!(RgbImage::from_raw(2, 2, vec![0; 11]).unwrap_err(), DataError::RawSize { .. }));
+    assert!(matches!(
+        RgbImage::open(&junk).unwrap_err(),
+        DataError::Image { .. }
+    ));
+    assert!(matches!(
+        RgbImage::from_raw(0, 10, vec![]).unwrap_err(),
+        DataError::EmptyImage { .. }
+    ));
+    assert!(matches!(
+        RgbImage::from_raw(2, 2, vec![0; 11]).unwrap_err(),
+        DataError::RawSize { .. }
+    ));
 }
 
 #[test]
 fn grayscale_and_rgba_are_converted() {
-    let gray = image::DynamicImage::ImageLuma8(image::GrayImage::from_fn(40, 30, |x, y| image::Luma([(x * 5 + y) as u8])));
+    let gray = image::DynamicImage::ImageLuma8(image::GrayImage::from_fn(40, 30, |x, y| {
+        image::Luma([(x * 5 + y) as u8])
+    }));
     let img = RgbImage::decode(&png_bytes(gray)).unwrap();
     assert_eq!((img.width, img.height), (40, 30));
     assert_eq!(&img.data[3 * 7..3 * 8], &[35, 35, 35]);
-    let rgba = image::DynamicImage::ImageRgba8(image::RgbaImage::from_fn(20, 10, |x, _| image::Rgba([x as u8, 2, 3, 0])));
+    let rgba = image::DynamicImage::ImageRgba8(image::RgbaImage::from_fn(20, 10, |x, _| {
+        image::Rgba([x as u8, 2, 3, 0])
+    }));
     let img = RgbImage::decode(&png_bytes(rgba)).unwrap();
     // Alpha is dropped, not composited (PIL's convert("RGB")).
     assert_eq!(&img.data[3 * 5..3 * 6], &[5, 2, 3]);
@@ -62,7 +81,11 @@ fn image_tokens_in_the_prompt_are_rejected() {
     let proc = processor();
     let img = RgbImage::from_raw(8, 8, vec![0; 192]).unwrap();
     let err = proc.process(&img, "pour <im_patch> tea").unwrap_err();
-    assert!(matches!(err, DataError::ImageTokenInPrompt { .. }) && err.to_string().contains("<im_patch>"), "{err}");
+    assert!(
+        matches!(err, DataError::ImageTokenInPrompt { .. })
+            && err.to_string().contains("<im_patch>"),
+        "{err}"
+    );
     // Other special-token text is tokenized as the reference does (to its id).
     let ids = proc.text_ids("stop<|endoftext|>").unwrap();
     assert!(ids[1..].contains(&151643));
@@ -86,7 +109,12 @@ fn check_layout(proc: &Processor, w: usize, h: usize) -> Result<(), TestCaseErro
     prop_assert_eq!(idx.len(), (1 + rows * cols) * 144);
     let mut seen = vec![false; ids.len()];
     for &i in idx.iter().filter(|&&i| i >= 0) {
-        prop_assert_eq!(ids[i as usize], sp.im_patch, "index {} is not an <im_patch>", i);
+        prop_assert_eq!(
+            ids[i as usize],
+            sp.im_patch,
+            "index {} is not an <im_patch>",
+            i
+        );
         prop_assert!(!seen[i as usize], "index {} used twice", i);
         seen[i as usize] = true;
     }

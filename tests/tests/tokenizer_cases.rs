@@ -11,12 +11,26 @@ fn every_case_matches_ids_and_decodings() {
     assert!(!list.is_empty());
     for case in list {
         let text = case["text"].as_str().unwrap();
-        let want: Vec<u32> = case["ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+        let want: Vec<u32> = case["ids"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as u32)
+            .collect();
         let ids = tok.encode(text).unwrap();
         assert_eq!(ids, want, "ids of {text:?}");
-        let tokens: Vec<String> = case["tokens"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().into()).collect();
+        let tokens: Vec<String> = case["tokens"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap().into())
+            .collect();
         assert_eq!(tok.tokens(text).unwrap(), tokens, "tokens of {text:?}");
-        assert_eq!(tok.decode(&ids, false).unwrap(), case["decoded"].as_str().unwrap(), "decode of {text:?}");
+        assert_eq!(
+            tok.decode(&ids, false).unwrap(),
+            case["decoded"].as_str().unwrap(),
+            "decode of {text:?}"
+        );
         assert_eq!(
             tok.decode(&ids, true).unwrap(),
             case["decoded_skip_special"].as_str().unwrap(),
@@ -45,7 +59,10 @@ fn special_token_ids_match() {
 #[test]
 fn missing_tokenizer_is_an_error_naming_the_file() {
     let err = MolmoTokenizer::from_file("/nonexistent/tokenizer.json").unwrap_err();
-    assert!(err.to_string().contains("/nonexistent/tokenizer.json"), "{err}");
+    assert!(
+        err.to_string().contains("/nonexistent/tokenizer.json"),
+        "{err}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("tokenizer.json");
     std::fs::write(&bad, "{\"not\": \"a tokenizer\"}").unwrap();

@@ -33,7 +33,10 @@ pub struct Checkpoint {
 impl std::fmt::Debug for Checkpoint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Checkpoint")
-            .field("files", &self.files.iter().map(|(p, _)| p).collect::<Vec<_>>())
+            .field(
+                "files",
+                &self.files.iter().map(|(p, _)| p).collect::<Vec<_>>(),
+            )
             .field("tensors", &self.tensors.len())
             .finish()
     }
@@ -55,7 +58,10 @@ fn map_dtype(d: safetensors::Dtype) -> Option<DType> {
 }
 
 fn mmap_file(path: &Path) -> Result<Mmap> {
-    let io = |source| WeightsError::Io { path: path.to_path_buf(), source };
+    let io = |source| WeightsError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let file = File::open(path).map_err(io)?;
     // SAFETY: the file is opened read-only; a checkpoint modified while mapped is the user's
     // responsibility, as in every mmap-based loader (safetensors, candle, PyTorch).
@@ -81,20 +87,30 @@ impl Checkpoint {
         if single.is_file() {
             return Self::open_files(&[single]);
         }
-        Err(WeightsError::NoCheckpoint { dir: dir.to_path_buf() })
+        Err(WeightsError::NoCheckpoint {
+            dir: dir.to_path_buf(),
+        })
     }
 
     /// Opens a shard index; every tensor it lists must be in the shard it names.
     pub fn open_index(index_path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(index_path)
-            .map_err(|source| WeightsError::Io { path: index_path.to_path_buf(), source })?;
-        let bad = |reason: String| WeightsError::BadIndex { path: index_path.to_path_buf(), reason };
+        let text = std::fs::read_to_string(index_path).map_err(|source| WeightsError::Io {
+            path: index_path.to_path_buf(),
+            source,
+        })?;
+        let bad = |reason: String| WeightsError::BadIndex {
+            path: index_path.to_path_buf(),
+            reason,
+        };
         let index: IndexFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         let dir = index_path.parent().unwrap_or(Path::new("."));
         let mut shard_names: Vec<&String> = index.weight_map.values().collect();
         shard_names.sort();
         shard_names.dedup();
-        if shard_names.iter().any(|s| s.contains('/') || s.contains('\\')) {
+        if shard_names
+            .iter()
+            .any(|s| s.contains('/') || s.contains('\\'))
+        {
             return Err(bad("shard names must be plain file names".into()));
         }
         let paths: Vec<PathBuf> = shard_names.iter().map(|s| dir.join(s)).collect();
@@ -112,18 +128,34 @@ impl Checkpoint {
                         all.files[e.file].0.display()
                     )))
                 }
-                None => return Err(bad(format!("{name} is listed in {shard} but not stored there"))),
+                None => {
+                    return Err(bad(format!(
+                        "{name} is listed in {shard} but not stored there"
+                    )))
+                }
             }
         }
         let unlisted = all.tensors.len() - tensors.len();
         if unlisted > 0 {
-            tracing::warn!("{unlisted} tensor(s) in the shards are not listed in {}; ignoring them", index_path.display());
+            tracing::warn!(
+                "{unlisted} tensor(s) in the shards are not listed in {}; ignoring them",
+                index_path.display()
+            );
         }
-        let ckpt = Checkpoint { files: all.files, tensors };
+        let ckpt = Checkpoint {
+            files: all.files,
+            tensors,
+        };
         if let Some(total) = index.metadata.get("total_size").and_then(|v| v.as_u64()) {
-            let stored: u64 = ckpt.tensors.values().map(|e| (e.end - e.start) as u64).sum();
+            let stored: u64 = ckpt
+                .tensors
+                .values()
+                .map(|e| (e.end - e.start) as u64)
+                .sum();
             if stored != total {
-                return Err(bad(format!("metadata.total_size is {total} bytes but the listed tensors take {stored}")));
+                return Err(bad(format!(
+                    "metadata.total_size is {total} bytes but the listed tensors take {stored}"
+                )));
             }
         }
         Ok(ckpt)
@@ -135,15 +167,20 @@ impl Checkpoint {
         let mut tensors = BTreeMap::new();
         for (fi, path) in paths.iter().enumerate() {
             let mmap = mmap_file(path)?;
-            let corrupt = |reason: String| WeightsError::Corrupt { path: path.clone(), reason };
-            let (header_len, meta) = SafeTensors::read_metadata(&mmap).map_err(|e| corrupt(format!("{e:?}")))?;
+            let corrupt = |reason: String| WeightsError::Corrupt {
+                path: path.clone(),
+                reason,
+            };
+            let (header_len, meta) =
+                SafeTensors::read_metadata(&mmap).map_err(|e| corrupt(format!("{e:?}")))?;
             let base = 8 + header_len;
             for (name, info) in meta.tensors() {
-                let dtype = map_dtype(info.dtype).ok_or_else(|| WeightsError::UnsupportedDtype {
-                    name: name.clone(),
-                    path: path.clone(),
-                    dtype: format!("{:?}", info.dtype),
-                })?;
+                let dtype =
+                    map_dtype(info.dtype).ok_or_else(|| WeightsError::UnsupportedDtype {
+                        name: name.clone(),
+                        path: path.clone(),
+                        dtype: format!("{:?}", info.dtype),
+                    })?;
                 let entry = TensorEntry {
                     file: fi,
                     dtype,
@@ -175,7 +212,13 @@ impl Checkpoint {
 
     /// Every stored tensor (name and shape), sorted by name.
     pub fn specs(&self) -> Vec<TensorSpec> {
-        self.tensors.iter().map(|(n, e)| TensorSpec { name: n.clone(), shape: e.shape.clone() }).collect()
+        self.tensors
+            .iter()
+            .map(|(n, e)| TensorSpec {
+                name: n.clone(),
+                shape: e.shape.clone(),
+            })
+            .collect()
     }
 
     /// Compares the stored tensors with `expected`; one error lists every disagreement.
@@ -185,7 +228,10 @@ impl Checkpoint {
         for spec in expected {
             wanted.insert(spec.name.as_str());
             match self.tensors.get(&spec.name) {
-                None => problems.push(Mismatch::Missing { name: spec.name.clone(), shape: spec.shape.clone() }),
+                None => problems.push(Mismatch::Missing {
+                    name: spec.name.clone(),
+                    shape: spec.shape.clone(),
+                }),
                 Some(e) if e.shape != spec.shape => problems.push(Mismatch::WrongShape {
                     name: spec.name.clone(),
                     expected: spec.shape.clone(),
@@ -196,7 +242,10 @@ impl Checkpoint {
         }
         for (name, e) in &self.tensors {
             if !wanted.contains(name.as_str()) {
-                problems.push(Mismatch::Unexpected { name: name.clone(), shape: e.shape.clone() });
+                problems.push(Mismatch::Unexpected {
+                    name: name.clone(),
+                    shape: e.shape.clone(),
+                });
             }
         }
         if problems.is_empty() {
@@ -209,13 +258,19 @@ impl Checkpoint {
     /// Loads one tensor (one copy out of the mapping) converted to `dtype`.
     pub fn load(&self, name: &str, dtype: DType, device: &Device) -> Result<Tensor> {
         let e = self.tensors.get(name).ok_or_else(|| {
-            WeightsError::Mismatch(vec![Mismatch::Missing { name: name.to_string(), shape: vec![] }])
+            WeightsError::Mismatch(vec![Mismatch::Missing {
+                name: name.to_string(),
+                shape: vec![],
+            }])
         })?;
         let (_, mmap) = &self.files[e.file];
         let bytes = &mmap[e.start..e.end];
         let tensor = Tensor::from_raw_buffer(bytes, e.dtype, &e.shape, device)
             .and_then(|t| t.to_dtype(dtype))
-            .map_err(|source| WeightsError::Tensor { name: name.to_string(), source })?;
+            .map_err(|source| WeightsError::Tensor {
+                name: name.to_string(),
+                source,
+            })?;
         release_pages(mmap, e.start, e.end);
         Ok(tensor)
     }
@@ -251,14 +306,21 @@ impl SimpleBackend for Checkpoint {
         match self.tensors.get(name) {
             None => candle_core::bail!("missing tensor {name} (expected shape {:?})", s.dims()),
             Some(e) if e.shape != s.dims() => {
-                candle_core::bail!("tensor {name}: expected shape {:?}, found {:?}", s.dims(), e.shape)
+                candle_core::bail!(
+                    "tensor {name}: expected shape {:?}, found {:?}",
+                    s.dims(),
+                    e.shape
+                )
             }
-            Some(_) => self.load(name, dtype, dev).map_err(|e| candle_core::Error::Msg(e.to_string())),
+            Some(_) => self
+                .load(name, dtype, dev)
+                .map_err(|e| candle_core::Error::Msg(e.to_string())),
         }
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.load(name, dtype, dev).map_err(|e| candle_core::Error::Msg(e.to_string()))
+        self.load(name, dtype, dev)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))
     }
 
     fn contains_tensor(&self, name: &str) -> bool {

@@ -11,7 +11,11 @@ pub enum Mismatch {
     /// The checkpoint holds a tensor the model does not use.
     Unexpected { name: String, shape: Vec<usize> },
     /// Both have it, with different shapes.
-    WrongShape { name: String, expected: Vec<usize>, found: Vec<usize> },
+    WrongShape {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
 }
 
 impl fmt::Display for Mismatch {
@@ -19,8 +23,15 @@ impl fmt::Display for Mismatch {
         match self {
             Mismatch::Missing { name, shape } => write!(f, "missing tensor {name} {shape:?}"),
             Mismatch::Unexpected { name, shape } => write!(f, "unexpected tensor {name} {shape:?}"),
-            Mismatch::WrongShape { name, expected, found } => {
-                write!(f, "wrong shape for {name}: expected {expected:?}, found {found:?}")
+            Mismatch::WrongShape {
+                name,
+                expected,
+                found,
+            } => {
+                write!(
+                    f,
+                    "wrong shape for {name}: expected {expected:?}, found {found:?}"
+                )
             }
         }
     }
@@ -41,9 +52,17 @@ pub enum WeightsError {
     #[error("no checkpoint in {dir}: expected model.safetensors or model.safetensors.index.json")]
     NoCheckpoint { dir: PathBuf },
     #[error("tensor {name} is in both {first} and {second}")]
-    Duplicate { name: String, first: PathBuf, second: PathBuf },
+    Duplicate {
+        name: String,
+        first: PathBuf,
+        second: PathBuf,
+    },
     #[error("tensor {name} in {path} has dtype {dtype}, which is not supported (F32, BF16, F16, F64, I64, I32, U32, U8 are)")]
-    UnsupportedDtype { name: String, path: PathBuf, dtype: String },
+    UnsupportedDtype {
+        name: String,
+        path: PathBuf,
+        dtype: String,
+    },
     #[error("checkpoint does not match the model ({} problem(s)):\n  {}", .0.len(), .0.iter().map(|m| m.to_string()).collect::<Vec<_>>().join("\n  "))]
     Mismatch(Vec<Mismatch>),
     #[error("tensor {name}: {source}")]

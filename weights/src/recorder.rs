@@ -40,12 +40,20 @@ impl SimpleBackend for ShapeRecorder {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         if let Ok(mut specs) = self.specs.lock() {
-            specs.push(TensorSpec { name: name.to_string(), shape: s.dims().to_vec() });
+            specs.push(TensorSpec {
+                name: name.to_string(),
+                shape: s.dims().to_vec(),
+            });
         }
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         candle_core::bail!("shape recorder cannot provide {name} without a shape")
     }
 

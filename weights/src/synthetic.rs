@@ -23,7 +23,9 @@ impl SyntheticBackend {
 }
 
 fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
 }
 
 impl SimpleBackend for SyntheticBackend {
@@ -37,8 +39,14 @@ impl SimpleBackend for SyntheticBackend {
     ) -> candle_core::Result<Tensor> {
         let n = s.elem_count();
         let mut state = (self.seed ^ fnv1a(name)) | 1;
-        let is_norm = name.ends_with("norm.weight") || name.ends_with("ln_f.weight") || name.ends_with("pre_ln.weight");
-        let (center, half) = if is_norm { (1.0f32, 0.1f32) } else { (0.0, self.scale) };
+        let is_norm = name.ends_with("norm.weight")
+            || name.ends_with("ln_f.weight")
+            || name.ends_with("pre_ln.weight");
+        let (center, half) = if is_norm {
+            (1.0f32, 0.1f32)
+        } else {
+            (0.0, self.scale)
+        };
         let values: Vec<f32> = (0..n)
             .map(|_| {
                 // xorshift64*: fast and good enough for weights
@@ -53,7 +61,12 @@ impl SimpleBackend for SyntheticBackend {
         Tensor::from_vec(values, s, dev)?.to_dtype(dtype)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         candle_core::bail!("synthetic backend cannot provide {name} without a shape")
     }
 

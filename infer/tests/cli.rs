@@ -1,0 +1,162 @@
+//! The `graspmolmo` binary against the reference fixtures: `generate` reproduces the greedy
+//! tokens, `inputs` reproduces the processor outputs, and errors exit with code 2.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use graspmolmo_tests::{fixture, read_json};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
+}
+
+/// The PNG of a preprocess fixture named by its safetensors path (via preprocess_cases.json).
+fn png_of(preprocess_fixture: &str) -> PathBuf {
+    let stem = Path::new(preprocess_fixture)
+        .file_stem()
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    let cases = read_json("preprocess/preprocess_cases.json");
+    fixture("preprocess").join(
+        cases["images"][&stem]["png"]
+            .as_str()
+            .expect("png of the fixture image"),
+    )
+}
+
+#[test]
+fn generate_prints_the_reference_greedy_tokens() {
+    let outputs = read_json("molmo-tiny/outputs.json");
+    let case = &outputs["image_prompt"];
+    let want: Vec<u64> = case["greedy_new_tokens"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    let out = bin()
+        .args(["generate", "--model"])
+        .arg(fixture("molmo-tiny"))
+        .arg("--image")
+        .arg(png_of(case["preprocess_fixture"].as_str().unwrap()))
+        .args([
+            "--prompt",
+            case["prompt"].as_str().unwrap(),
+            "--max-new-tokens",
+            &want.len().to_string(),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let got: Vec<u64> = json["token_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(got, want);
+    assert!(json["text"].is_string() && json["points"].is_array());
+}
+
+#[test]
+fn inputs_reproduces_every_fixture_file() {
+    let cases = read_json("preprocess/preprocess_cases.json");
+    let prompt = cases["prompt"].as_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for (name, case) in cases["images"].as_object().unwrap() {
+        let out = dir.path().join(format!("{name}.safetensors"));
+        let status = bin()
+            .args(["inputs", "--model"])
+            .arg(fixture("molmo-tiny"))
+            .arg("--image")
+            .arg(fixture("preprocess").join(case["png"].as_str().unwrap()))
+            .args(["--prompt", prompt, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            status.status.success(),
+            "{}",
+            String::from_utf8_lossy(&status.stderr)
+        );
+        let ours: HashMap<String, Tensor> =
+            candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+        let want: HashMap<String, Tensor> = candle_core::safetensors::load(
+            fixture(format!("preprocess/{name}.safetensors")),
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert_eq!(ours.len(), want.len());
+        for (key, w) in &want {
+            let o = &ours[key];
+            assert_eq!((o.dtype(), o.dims()), (w.dtype(), w.dims()), "{name} {key}");
+            let diff = (o.to_dtype(DType::F64).unwrap() - w.to_dtype(DType::F64).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            let tol = if key == "images" { 1e-5 } else { 0.0 };
+            assert!(diff <= tol, "{name} {key} differs by {diff}");
+        }
+    }
+}
+
+#[test]
+fn missing_model_exits_with_code_2() {
+    let out = bin()
+        .args([
+            "generate",
+            "--model",
+            "/nonexistent/model",
+            "--prompt",
+            "hi",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/model"));
+    let out = bin()
+        .args(["inputs", "--model"])
+        .arg(fixture("molmo-tiny"))
+        .args([
+            "--image",
+            "/nonexistent/a.png",
+            "--prompt",
+            "hi",
+            "--out",
+            "/tmp/x.safetensors",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    // A folder that does not exist for the output: nothing is written, exit 2.
+    let out = bin()
+        .args(["inputs", "--model"])
+        .arg(fixture("molmo-tiny"))
+        .arg("--image")
+        .arg(fixture("preprocess/img_64x48.png"))
+        .args(["--prompt", "hi", "--out", "/nonexistent/dir/x.safetensors"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
