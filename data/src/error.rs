@@ -26,6 +26,10 @@ pub enum DataError {
     ImageTokenInPrompt { token: String },
     #[error("empty {what}")]
     Empty { what: &'static str },
+    #[error("invalid intrinsics: {0}")]
+    Intrinsics(String),
+    #[error("{path}: {reason}")]
+    Npy { path: PathBuf, reason: String },
     #[error("preprocessor config {path}: {reason}")]
     ProcessorConfig { path: PathBuf, reason: String },
 }

@@ -2,14 +2,19 @@
 //! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
 //! token layout), and the point syntax of Molmo/GraspMolmo answers.
 
+pub mod cloud;
 pub mod error;
+pub mod geometry;
 pub mod image;
+pub mod npy;
 pub mod points;
 pub mod preprocess;
 pub mod prompt;
 pub mod tokenizer;
 
+pub use cloud::{DepthImage, PointCloud};
 pub use error::DataError;
+pub use geometry::{CameraFromGrasp, GripperGeometry, Intrinsics, Transform, WorldFromCamera};
 pub use image::RgbImage;
 pub use points::{parse_point, Point, PointParse};
 pub use preprocess::{MolmoInputs, Processor, ProcessorConfig};

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod error;
 pub mod inputs;
+pub mod matcher;
 pub mod runner;
 
 pub use error::InferError;

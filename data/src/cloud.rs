@@ -1,0 +1,95 @@
+//! Depth images and point clouds in the OpenCV camera frame: back-projection of z-depth with
+//! invalid pixels dropped (GraspMolmo's `depth_to_pc`), and reading depth and clouds from files.
+
+use std::path::Path;
+
+use crate::geometry::Intrinsics;
+use crate::npy::NpyArray;
+use crate::{DataError, Result};
+
+/// Z-depth in metres, row-major; 0, negative and NaN mean "no depth".
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+/// Points in the camera frame (metres), with the pixel each came from when back-projected.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PointCloud {
+    pub points: Vec<[f64; 3]>,
+    /// (u, v) of each point for clouds made from depth; empty otherwise.
+    pub pixels: Vec<[u32; 2]>,
+}
+
+impl DepthImage {
+    /// Reads a 16-bit PNG (values times `scale` metres, e.g. 0.001 for millimetres) or a float
+    /// `.npy` of shape [H, W] (metres, times `scale`).
+    pub fn open(path: impl AsRef<Path>, scale: f64) -> Result<Self> {
+        let path = path.as_ref();
+        let is_npy = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+        let (width, height, data) = if is_npy {
+            let a = NpyArray::read(path)?;
+            a.expect_shape(path, "a depth image", &[None, None])?;
+            (a.shape[1], a.shape[0], a.data.iter().map(|&v| (v * scale) as f32).collect())
+        } else {
+            let bytes = std::fs::read(path).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })?;
+            let img = ::image::load_from_memory(&bytes).map_err(|e| DataError::Image { path: path.into(), reason: e.to_string() })?;
+            let gray = match img {
+                ::image::DynamicImage::ImageLuma16(g) => g,
+                ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => img.to_luma16(),
+                other => {
+                    return Err(DataError::Image {
+                        path: path.into(),
+                        reason: format!("a depth PNG must be single-channel 16-bit, found {:?}", other.color()),
+                    })
+                }
+            };
+            let (w, h) = (gray.width() as usize, gray.height() as usize);
+            (w, h, gray.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect())
+        };
+        if width == 0 || height == 0 {
+            return Err(DataError::EmptyImage { width, height });
+        }
+        Ok(Self { width, height, data })
+    }
+
+    /// `depth_to_pc`: every pixel with depth > 0 (NaN dropped; +inf kept as the reference keeps it),
+    /// in row-major order, back-projected with `K`.
+    pub fn to_cloud(&self, k: &Intrinsics) -> PointCloud {
+        let mut cloud = PointCloud::default();
+        for v in 0..self.height {
+            for u in 0..self.width {
+                let d = self.data[v * self.width + u];
+                if d > 0.0 {
+                    cloud.points.push(k.back_project(u as f64, v as f64, d));
+                    cloud.pixels.push([u as u32, v as u32]);
+                }
+            }
+        }
+        cloud
+    }
+}
+
+impl PointCloud {
+    /// Reads an [N, 3] or [H, W, 3] `.npy` (camera frame, metres); H x W x 3 clouds are flattened.
+    pub fn from_npy(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let a = NpyArray::read(path)?;
+        if a.shape.len() == 3 {
+            a.expect_shape(path, "a cloud", &[None, None, Some(3)])?;
+        } else {
+            a.expect_shape(path, "a cloud", &[None, Some(3)])?;
+        }
+        Ok(Self { points: a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(), pixels: vec![] })
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
