@@ -23,36 +23,94 @@ pub struct PointCloud {
     pub pixels: Vec<[u32; 2]>,
 }
 
+/// An RGB-D frame: colour and depth of the same size, and the intrinsics of both.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbdFrame {
+    pub rgb: crate::RgbImage,
+    pub depth: DepthImage,
+    pub intrinsics: Intrinsics,
+}
+
+impl RgbdFrame {
+    /// Checks that colour and depth have the same size.
+    pub fn new(rgb: crate::RgbImage, depth: DepthImage, intrinsics: Intrinsics) -> Result<Self> {
+        if (rgb.width, rgb.height) != (depth.width, depth.height) {
+            return Err(DataError::SizeMismatch {
+                rgb: (rgb.width, rgb.height),
+                depth: (depth.width, depth.height),
+            });
+        }
+        Ok(Self {
+            rgb,
+            depth,
+            intrinsics,
+        })
+    }
+
+    /// The frame's cloud (valid depth only), in the camera frame.
+    pub fn cloud(&self) -> PointCloud {
+        self.depth.to_cloud(&self.intrinsics)
+    }
+}
+
 impl DepthImage {
     /// Reads a 16-bit PNG (values times `scale` metres, e.g. 0.001 for millimetres) or a float
     /// `.npy` of shape [H, W] (metres, times `scale`).
     pub fn open(path: impl AsRef<Path>, scale: f64) -> Result<Self> {
         let path = path.as_ref();
-        let is_npy = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+        let is_npy = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
         let (width, height, data) = if is_npy {
             let a = NpyArray::read(path)?;
             a.expect_shape(path, "a depth image", &[None, None])?;
-            (a.shape[1], a.shape[0], a.data.iter().map(|&v| (v * scale) as f32).collect())
+            (
+                a.shape[1],
+                a.shape[0],
+                a.data.iter().map(|&v| (v * scale) as f32).collect(),
+            )
         } else {
-            let bytes = std::fs::read(path).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })?;
-            let img = ::image::load_from_memory(&bytes).map_err(|e| DataError::Image { path: path.into(), reason: e.to_string() })?;
+            let bytes = std::fs::read(path).map_err(|e| DataError::Read {
+                path: path.into(),
+                reason: e.to_string(),
+            })?;
+            let img = ::image::load_from_memory(&bytes).map_err(|e| DataError::Image {
+                path: path.into(),
+                reason: e.to_string(),
+            })?;
             let gray = match img {
                 ::image::DynamicImage::ImageLuma16(g) => g,
-                ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => img.to_luma16(),
+                ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => {
+                    img.to_luma16()
+                }
                 other => {
                     return Err(DataError::Image {
                         path: path.into(),
-                        reason: format!("a depth PNG must be single-channel 16-bit, found {:?}", other.color()),
+                        reason: format!(
+                            "a depth PNG must be single-channel 16-bit, found {:?}",
+                            other.color()
+                        ),
                     })
                 }
             };
             let (w, h) = (gray.width() as usize, gray.height() as usize);
-            (w, h, gray.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect())
+            (
+                w,
+                h,
+                gray.into_raw()
+                    .into_iter()
+                    .map(|v| (v as f64 * scale) as f32)
+                    .collect(),
+            )
         };
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { width, height });
         }
-        Ok(Self { width, height, data })
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
     }
 
     /// `depth_to_pc`: every pixel with depth > 0 (NaN dropped; +inf kept as the reference keeps it),
@@ -82,7 +140,10 @@ impl PointCloud {
         } else {
             a.expect_shape(path, "a cloud", &[None, Some(3)])?;
         }
-        Ok(Self { points: a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(), pixels: vec![] })
+        Ok(Self {
+            points: a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            pixels: vec![],
+        })
     }
 
     pub fn len(&self) -> usize {

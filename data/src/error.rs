@@ -26,6 +26,11 @@ pub enum DataError {
     ImageTokenInPrompt { token: String },
     #[error("empty {what}")]
     Empty { what: &'static str },
+    #[error("RGB is {}x{} but depth is {}x{}: they must be the same size", rgb.0, rgb.1, depth.0, depth.1)]
+    SizeMismatch {
+        rgb: (usize, usize),
+        depth: (usize, usize),
+    },
     #[error("invalid intrinsics: {0}")]
     Intrinsics(String),
     #[error("{path}: {reason}")]

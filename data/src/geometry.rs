@@ -92,7 +92,10 @@ impl<To, From> Transform<To, From> {
 
     /// Wraps a matrix without checking it (use [`Transform::from_matrix`] for user data).
     pub fn from_matrix_unchecked(m: [[f64; 4]; 4]) -> Self {
-        Self { m, _frames: PhantomData }
+        Self {
+            m,
+            _frames: PhantomData,
+        }
     }
 
     /// Wraps a matrix after checking that it is a rigid transform.
@@ -148,7 +151,8 @@ impl<To, From> Transform<To, From> {
         if worst > RIGID_TOLERANCE {
             return Err(RigidError::NotOrthonormal(worst));
         }
-        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
             + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
         if (det - 1.0).abs() > RIGID_TOLERANCE {
             return Err(RigidError::Reflection(det));
@@ -223,10 +227,15 @@ impl Intrinsics {
             return bad("K has a non-finite entry".into());
         }
         if k[0][0] == 0.0 || k[1][1] == 0.0 {
-            return bad(format!("focal lengths must be non-zero (fx = {}, fy = {})", k[0][0], k[1][1]));
+            return bad(format!(
+                "focal lengths must be non-zero (fx = {}, fy = {})",
+                k[0][0], k[1][1]
+            ));
         }
         if k[1][0] != 0.0 || k[2][0] != 0.0 || k[2][1] != 0.0 || k[2][2] != 1.0 {
-            return bad(format!("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k:?}"));
+            return bad(format!(
+                "K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k:?}"
+            ));
         }
         Ok(Self { k })
     }
@@ -234,18 +243,32 @@ impl Intrinsics {
     /// Reads `{"fx":..,"fy":..,"cx":..,"cy":..}` or `{"K": [[..],[..],[..]]}`.
     pub fn from_json(text: &str) -> Result<Self> {
         let parsed: IntrinsicsJson = serde_json::from_str(text).map_err(|e| {
-            DataError::Intrinsics(format!("expected {{\"fx\",\"fy\",\"cx\",\"cy\"}} or {{\"K\": 3x3}}: {e}"))
+            DataError::Intrinsics(format!(
+                "expected {{\"fx\",\"fy\",\"cx\",\"cy\"}} or {{\"K\": 3x3}}: {e}"
+            ))
         })?;
         match parsed {
             IntrinsicsJson::Matrix { k } => Self::from_k(k),
-            IntrinsicsJson::Focal { fx, fy, cx, cy, skew } => Self::from_k([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+            IntrinsicsJson::Focal {
+                fx,
+                fy,
+                cx,
+                cy,
+                skew,
+            } => Self::from_k([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
         }
     }
 
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })?;
-        Self::from_json(&text).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::Read {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        Self::from_json(&text).map_err(|e| DataError::Read {
+            path: path.into(),
+            reason: e.to_string(),
+        })
     }
 
     /// `(u, v) = ((Kp)_0 / (Kp)_2, (Kp)_1 / (Kp)_2)`; `None` when `p.z` is not > `min_z`.
@@ -254,7 +277,7 @@ impl Intrinsics {
         let x = k[0][0] * p[0] + k[0][1] * p[1] + k[0][2] * p[2];
         let y = k[1][1] * p[1] + k[1][2] * p[2];
         let z = p[2];
-        if !(z > min_z) || !x.is_finite() || !y.is_finite() {
+        if z.is_nan() || z <= min_z || !x.is_finite() || !y.is_finite() {
             return None;
         }
         Some([x / z, y / z])
@@ -264,7 +287,11 @@ impl Intrinsics {
     /// LAPACK does it for this K (the reference's `np.linalg.solve`).
     pub fn back_project(&self, u: f64, v: f64, depth: f32) -> [f64; 3] {
         let k = &self.k;
-        let b = [(u as f32 * depth) as f64, (v as f32 * depth) as f64, depth as f64];
+        let b = [
+            (u as f32 * depth) as f64,
+            (v as f32 * depth) as f64,
+            depth as f64,
+        ];
         let z = b[2] / k[2][2];
         let y = (b[1] - z * k[1][2]) / k[1][1];
         let x = (b[0] - z * k[0][2] - y * k[0][1]) / k[0][0];
@@ -289,7 +316,12 @@ pub struct GripperGeometry {
 impl Default for GripperGeometry {
     /// The Franka hand: box x ±0.041, y ±0.005, z 0.066..0.112.
     fn default() -> Self {
-        Self { half_span: 0.041, half_thickness: 0.005, palm_depth: 0.066, finger_tip_depth: 0.112 }
+        Self {
+            half_span: 0.041,
+            half_thickness: 0.005,
+            palm_depth: 0.066,
+            finger_tip_depth: 0.112,
+        }
     }
 }
 
@@ -297,7 +329,10 @@ impl GripperGeometry {
     /// Reads a JSON file with the four fields (metres).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let err = |reason: String| DataError::Read { path: path.into(), reason };
+        let err = |reason: String| DataError::Read {
+            path: path.into(),
+            reason,
+        };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let g: Self = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
         g.check().map_err(err)?;
@@ -305,9 +340,14 @@ impl GripperGeometry {
     }
 
     pub fn check(&self) -> std::result::Result<(), String> {
-        let ok = [self.half_span, self.half_thickness, self.palm_depth, self.finger_tip_depth]
-            .iter()
-            .all(|v| v.is_finite() && *v >= 0.0)
+        let ok = [
+            self.half_span,
+            self.half_thickness,
+            self.palm_depth,
+            self.finger_tip_depth,
+        ]
+        .iter()
+        .all(|v| v.is_finite() && *v >= 0.0)
             && self.finger_tip_depth > self.palm_depth;
         if ok {
             Ok(())
@@ -332,7 +372,8 @@ impl GripperGeometry {
     /// Radius of the sphere around the box centre that contains the box.
     pub fn volume_radius(&self) -> f64 {
         let hz = (self.finger_tip_depth - self.palm_depth) / 2.0;
-        (self.half_span * self.half_span + self.half_thickness * self.half_thickness + hz * hz).sqrt()
+        (self.half_span * self.half_span + self.half_thickness * self.half_thickness + hz * hz)
+            .sqrt()
     }
 
     /// The "U" drawn for a grasp: fingertip, finger base, other finger base, other fingertip.
@@ -366,4 +407,39 @@ pub fn opengl_to_opencv(world_from_gl_camera: &[[f64; 4]; 4]) -> WorldFromCamera
         row[2] = -row[2];
     }
     Transform::from_matrix_unchecked(m)
+}
+
+/// Reads K x 4 x 4 camera-frame grasps from `.npy` (or a JSON list of 4x4 row-major matrices),
+/// checking each is a rigid transform; errors name the file and the index.
+pub fn read_grasps(path: impl AsRef<Path>) -> Result<Vec<CameraFromGrasp>> {
+    let path = path.as_ref();
+    let is_json = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    let mats: Vec<[[f64; 4]; 4]> = if is_json {
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::Read {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        serde_json::from_str(&text).map_err(|e| DataError::Read {
+            path: path.into(),
+            reason: format!("expected a list of 4x4 matrices: {e}"),
+        })?
+    } else {
+        let a = crate::npy::NpyArray::read(path)?;
+        a.expect_shape(path, "grasps", &[None, Some(4), Some(4)])?;
+        a.data
+            .chunks_exact(16)
+            .map(|m| [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]))
+            .collect()
+    };
+    mats.into_iter()
+        .enumerate()
+        .map(|(i, m)| {
+            CameraFromGrasp::from_matrix(m).map_err(|e| DataError::Npy {
+                path: path.into(),
+                reason: format!("grasp {i} is not a rigid transform: {e}"),
+            })
+        })
+        .collect()
 }

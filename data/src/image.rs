@@ -60,19 +60,21 @@ impl RgbImage {
         Self::from_raw(w, h, rgb.into_raw())
     }
 
-    /// Writes the image as PNG.
-    pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        ::image::save_buffer(
-            path,
+    /// Encodes the image as PNG bytes (write them atomically with the weights crate's `fsutil`).
+    pub fn encode_png(&self) -> Result<Vec<u8>> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        ::image::write_buffer_with_format(
+            &mut out,
             &self.data,
             self.width as u32,
             self.height as u32,
             ::image::ExtendedColorType::Rgb8,
+            ::image::ImageFormat::Png,
         )
         .map_err(|e| DataError::Image {
-            path: path.into(),
+            path: "<png>".into(),
             reason: e.to_string(),
-        })
+        })?;
+        Ok(out.into_inner())
     }
 }

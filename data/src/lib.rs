@@ -12,7 +12,7 @@ pub mod preprocess;
 pub mod prompt;
 pub mod tokenizer;
 
-pub use cloud::{DepthImage, PointCloud};
+pub use cloud::{DepthImage, PointCloud, RgbdFrame};
 pub use error::DataError;
 pub use geometry::{CameraFromGrasp, GripperGeometry, Intrinsics, Transform, WorldFromCamera};
 pub use image::RgbImage;

@@ -126,3 +126,81 @@ pub fn bench_preprocess(
     }
     Ok(secs)
 }
+
+/// A synthetic depth scene (a tilted table with bumps) and `k` grasps placed on its surface.
+pub fn synthetic_scene(
+    width: usize,
+    height: usize,
+    k: usize,
+    seed: u64,
+) -> (
+    graspmolmo_data::PointCloud,
+    graspmolmo_data::Intrinsics,
+    Vec<graspmolmo_data::CameraFromGrasp>,
+) {
+    use graspmolmo_data::{CameraFromGrasp, DepthImage, Intrinsics};
+    let intr = Intrinsics::new(600.0, 600.0, width as f64 / 2.0, height as f64 / 2.0)
+        .expect("valid intrinsics");
+    let data = (0..height)
+        .flat_map(|v| {
+            (0..width).map(move |u| {
+                let (x, y) = (u as f32 / width as f32, v as f32 / height as f32);
+                0.7 + 0.25 * y + 0.03 * (12.0 * x).sin() * (9.0 * y).cos()
+            })
+        })
+        .collect();
+    let depth = DepthImage {
+        width,
+        height,
+        data,
+    };
+    let cloud = depth.to_cloud(&intr);
+    let mut state = seed | 1;
+    let mut rand = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let grasps = (0..k)
+        .map(|_| {
+            let p = cloud.points[(rand() * cloud.len() as f64) as usize % cloud.len()];
+            // Approach roughly along the view ray, tilted a little; closing axis random about it.
+            let mut z = [
+                p[0] + 0.2 * (rand() - 0.5),
+                p[1] + 0.2 * (rand() - 0.5),
+                p[2],
+            ];
+            let n = (z[0] * z[0] + z[1] * z[1] + z[2] * z[2]).sqrt();
+            z = z.map(|c| c / n);
+            let a = rand() * std::f64::consts::TAU;
+            let helper = if z[0].abs() < 0.9 {
+                [1.0, 0.0, 0.0]
+            } else {
+                [0.0, 1.0, 0.0]
+            };
+            let cross = |a: [f64; 3], b: [f64; 3]| {
+                [
+                    a[1] * b[2] - a[2] * b[1],
+                    a[2] * b[0] - a[0] * b[2],
+                    a[0] * b[1] - a[1] * b[0],
+                ]
+            };
+            let norm = |v: [f64; 3]| {
+                let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                v.map(|c| c / n)
+            };
+            let x0 = norm(cross(helper, z));
+            let y0 = cross(z, x0);
+            let x = norm([0, 1, 2].map(|i| a.cos() * x0[i] + a.sin() * y0[i]));
+            let y = cross(z, x);
+            let depth_in = 0.089 + 0.03 * (rand() - 0.5);
+            let t = [0, 1, 2].map(|i| p[i] - depth_in * z[i]);
+            CameraFromGrasp::from_parts(
+                [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]],
+                t,
+            )
+        })
+        .collect();
+    (cloud, intr, grasps)
+}

@@ -10,6 +10,8 @@ pub enum InferError {
     Weights(#[from] graspmolmo_weights::WeightsError),
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Match(#[from] crate::matcher::MatchError),
     #[error("invalid argument {what}: {why}")]
     Argument { what: &'static str, why: String },
 }
@@ -19,7 +21,10 @@ impl InferError {
     pub fn exit_code(&self) -> i32 {
         use graspmolmo_model::ModelError as M;
         match self {
-            InferError::Data(_) | InferError::Weights(_) | InferError::Argument { .. } => 2,
+            InferError::Data(_)
+            | InferError::Weights(_)
+            | InferError::Argument { .. }
+            | InferError::Match(_) => 2,
             InferError::Model(
                 M::Config { .. } | M::Weights(_) | M::Unsupported { .. } | M::TooLong { .. },
             ) => 2,

@@ -2,6 +2,7 @@
 //! image and a prompt, and the `graspmolmo` command-line tool (see `main.rs`).
 
 pub mod bench;
+pub mod draw;
 pub mod error;
 pub mod inputs;
 pub mod matcher;

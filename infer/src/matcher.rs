@@ -28,18 +28,12 @@ pub enum MatchError {
 }
 
 /// Matching settings; the defaults reproduce the reference.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct MatchOptions {
     pub gripper: GripperGeometry,
     /// Drop candidates whose point came from the fallback farther than this (metres) from the
     /// palm point. `None` (the reference) keeps every fallback.
     pub max_fallback_distance: Option<f64>,
-}
-
-impl Default for MatchOptions {
-    fn default() -> Self {
-        Self { gripper: GripperGeometry::default(), max_fallback_distance: None }
-    }
 }
 
 /// Where a candidate's grasp point came from.
@@ -76,11 +70,20 @@ pub struct MatchResult {
     pub ranking: Vec<CandidateMatch>,
 }
 
-/// The usable cloud points in a k-d tree, with their rows in the input cloud.
+/// The usable cloud points in a k-d tree, with their rows in the input cloud. The tree holds f32
+/// copies and only proposes candidates (radii inflated by [`TREE_SLACK`]); every decision is
+/// made on the f64 points.
 pub struct CloudIndex {
     points: Vec<[f64; 3]>,
     rows: Vec<usize>,
-    tree: ImmutableKdTree<f64, 3>,
+    tree: ImmutableKdTree<f32, 3>,
+}
+
+/// Metres added to every tree radius to cover f32 rounding of the stored coordinates.
+const TREE_SLACK: f64 = 1e-4;
+
+fn to_f32(p: &[f64; 3]) -> [f32; 3] {
+    p.map(|v| v as f32)
 }
 
 impl std::fmt::Debug for CloudIndex {
@@ -119,7 +122,9 @@ impl CloudIndex {
         if points.is_empty() {
             return Err(MatchError::NoValidPoints { total: cloud.len() });
         }
-        let tree = ImmutableKdTree::new_from_slice(&points).map_err(|_| MatchError::NoValidPoints { total: cloud.len() })?;
+        let coords: Vec<[f32; 3]> = points.iter().map(to_f32).collect();
+        let tree = ImmutableKdTree::new_from_slice(&coords)
+            .map_err(|_| MatchError::NoValidPoints { total: cloud.len() })?;
         Ok(Self { points, rows, tree })
     }
 
@@ -139,11 +144,17 @@ impl CloudIndex {
         let along = |d: f64| [t[0] + d * z[0], t[1] + d * z[1], t[2] + d * z[2]];
         let reference = along(gripper.palm_depth);
         let centre = along(gripper.volume_center_depth());
-        let radius = gripper.volume_radius() + 1e-6;
+        let radius = (gripper.volume_radius() + TREE_SLACK) as f32;
         let (lo, hi) = gripper.volume();
         let mut best: Option<(f64, usize)> = None;
         let mut count = 0;
-        for hit in self.tree.query(&centre).within::<SquaredEuclidean<f64>>(radius * radius).unsorted().execute() {
+        for hit in self
+            .tree
+            .query(&to_f32(&centre))
+            .within::<SquaredEuclidean<f32>>(radius * radius)
+            .unsorted()
+            .execute()
+        {
             let k = hit.item as usize;
             let p = &self.points[k];
             let d = [p[0] - t[0], p[1] - t[1], p[2] - t[2]];
@@ -157,27 +168,49 @@ impl CloudIndex {
             }
         }
         if let Some((_, k)) = best {
-            return GraspPoint { point: self.points[k], cloud_index: self.rows[k], source: PointSource::InVolume { count } };
+            return GraspPoint {
+                point: self.points[k],
+                cloud_index: self.rows[k],
+                source: PointSource::InVolume { count },
+            };
         }
         let k = self.nearest(&reference);
         let point = self.points[k];
-        GraspPoint { point, cloud_index: self.rows[k], source: PointSource::Fallback { distance: dist2(&point, &reference).sqrt() } }
+        GraspPoint {
+            point,
+            cloud_index: self.rows[k],
+            source: PointSource::Fallback {
+                distance: dist2(&point, &reference).sqrt(),
+            },
+        }
     }
 
-    /// The nearest point to `q`, lowest index among exact ties.
+    /// The nearest point to `q` in f64, lowest index among exact ties: the f32 tree's nearest
+    /// bounds the search, then every point within that distance (plus slack) is compared exactly.
     fn nearest(&self, q: &[f64; 3]) -> usize {
-        let nn = self.tree.query(q).nearest_one::<SquaredEuclidean<f64>>().execute();
-        let best = dist2(&self.points[nn.item as usize], q);
-        self.tree
-            .query(q)
-            .within::<SquaredEuclidean<f64>>(nn.distance.max(best) * (1.0 + 1e-12) + 1e-300)
+        let qf = to_f32(q);
+        let nn = self
+            .tree
+            .query(&qf)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        let bound = dist2(&self.points[nn.item as usize], q).sqrt() + 2.0 * TREE_SLACK;
+        let r = bound as f32;
+        let mut best = (dist2(&self.points[nn.item as usize], q), nn.item as usize);
+        for h in self
+            .tree
+            .query(&qf)
+            .within::<SquaredEuclidean<f32>>(r * r)
             .unsorted()
             .execute()
-            .into_iter()
-            .map(|h| h.item as usize)
-            .filter(|&k| dist2(&self.points[k], q) == best)
-            .min()
-            .unwrap_or(nn.item as usize)
+        {
+            let k = h.item as usize;
+            let d = dist2(&self.points[k], q);
+            if d < best.0 || (d == best.0 && k < best.1) {
+                best = (d, k);
+            }
+        }
+        best.1
     }
 }
 
@@ -187,7 +220,8 @@ pub fn check_candidates(grasps: &[CameraFromGrasp]) -> Result<(), MatchError> {
         return Err(MatchError::NoCandidates);
     }
     for (index, g) in grasps.iter().enumerate() {
-        g.check_rigid().map_err(|reason| MatchError::NonRigidGrasp { index, reason })?;
+        g.check_rigid()
+            .map_err(|reason| MatchError::NonRigidGrasp { index, reason })?;
     }
     Ok(())
 }
@@ -202,7 +236,10 @@ pub fn match_indexed(
 ) -> Result<MatchResult, MatchError> {
     check_candidates(grasps)?;
     if !pixel.iter().all(|v| v.is_finite()) {
-        return Err(MatchError::BadPixel { u: pixel[0], v: pixel[1] });
+        return Err(MatchError::BadPixel {
+            u: pixel[0],
+            v: pixel[1],
+        });
     }
     let mut ranking: Vec<CandidateMatch> = grasps
         .iter()
@@ -217,7 +254,8 @@ pub fn match_indexed(
             let pixel_distance = if dropped_far {
                 None
             } else {
-                px.map(|p| ((p[0] - pixel[0]).powi(2) + (p[1] - pixel[1]).powi(2)).sqrt()).filter(|d| d.is_finite())
+                px.map(|p| ((p[0] - pixel[0]).powi(2) + (p[1] - pixel[1]).powi(2)).sqrt())
+                    .filter(|d| d.is_finite())
             };
             CandidateMatch {
                 index: i,
@@ -237,8 +275,13 @@ pub fn match_indexed(
         (None, None) => a.index.cmp(&b.index),
     });
     match ranking.first() {
-        Some(best) if best.pixel_distance.is_some() => Ok(MatchResult { chosen: best.index, ranking }),
-        _ => Err(MatchError::NoMatchableCandidate { dropped_far: ranking.iter().filter(|c| c.dropped_far).count() }),
+        Some(best) if best.pixel_distance.is_some() => Ok(MatchResult {
+            chosen: best.index,
+            ranking,
+        }),
+        _ => Err(MatchError::NoMatchableCandidate {
+            dropped_far: ranking.iter().filter(|c| c.dropped_far).count(),
+        }),
     }
 }
 

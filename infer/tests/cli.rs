@@ -160,3 +160,116 @@ fn missing_model_exits_with_code_2() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// `graspmolmo match` on the grasp-match fixture: the reference's chosen index for every
+/// predicted pixel, from a cloud file and from a depth file, and an overlay PNG.
+#[test]
+fn match_reproduces_the_reference_choices() {
+    use graspmolmo_data::npy::encode_f64;
+    let t: HashMap<String, Tensor> = candle_core::safetensors::load(
+        fixture("grasp-match/grasp_cases.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let f64s = |k: &str| -> Vec<f64> {
+        t[k].to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let write = |name: &str, key: &str| {
+        let path = p(name);
+        std::fs::write(&path, encode_f64(&path, t[key].dims(), &f64s(key)).unwrap()).unwrap();
+        path
+    };
+    let cloud = write("pc.npy", "pc");
+    let grasps = write("grasps.npy", "grasps");
+    let depth = write("depth.npy", "depth");
+    let k = f64s("cam_K");
+    std::fs::write(
+        p("K.json"),
+        serde_json::json!({"K": [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]})
+            .to_string(),
+    )
+    .unwrap();
+    let pts = f64s("pred_points_px");
+    let want = f64s("pred_grasp_idx");
+    for (i, w) in want.iter().enumerate() {
+        let point = format!("{},{}", pts[2 * i], pts[2 * i + 1]);
+        for source in [
+            ["--cloud", cloud.to_str().unwrap()],
+            ["--depth", depth.to_str().unwrap()],
+        ] {
+            let mut cmd = bin();
+            cmd.arg("match")
+                .args(source)
+                .args(["--depth-scale", "1"])
+                .arg("--intrinsics")
+                .arg(p("K.json"));
+            cmd.arg("--grasps")
+                .arg(&grasps)
+                .args(["--point", &point, "--json"]);
+            let out = cmd.output().unwrap();
+            assert!(
+                out.status.success(),
+                "{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert_eq!(
+                json["chosen"].as_f64().unwrap(),
+                *w,
+                "prediction {i} via {}",
+                source[0]
+            );
+            assert_eq!(
+                json["ranking"].as_array().unwrap().len(),
+                t["grasps"].dims()[0]
+            );
+        }
+    }
+    // The overlay: a new PNG of the RGB's size, drawn on.
+    let overlay = p("overlay.png");
+    let out = bin()
+        .arg("match")
+        .arg("--cloud")
+        .arg(&cloud)
+        .arg("--intrinsics")
+        .arg(p("K.json"))
+        .arg("--grasps")
+        .arg(&grasps)
+        .args(["--point", &format!("{},{}", pts[0], pts[1])])
+        .arg("--rgb")
+        .arg(fixture("grasp-match/rgb.png"))
+        .arg("--overlay")
+        .arg(&overlay)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let before = graspmolmo_data::RgbImage::open(fixture("grasp-match/rgb.png")).unwrap();
+    let after = graspmolmo_data::RgbImage::open(&overlay).unwrap();
+    assert_eq!((after.width, after.height), (before.width, before.height));
+    assert_ne!(after.data, before.data);
+    // Bad input: exit code 2 and nothing written.
+    std::fs::write(p("K0.json"), r#"{"fx": 0, "fy": 1, "cx": 0, "cy": 0}"#).unwrap();
+    let out = bin()
+        .arg("match")
+        .arg("--cloud")
+        .arg(&cloud)
+        .arg("--intrinsics")
+        .arg(p("K0.json"))
+        .arg("--grasps")
+        .arg(&grasps)
+        .args(["--point", "1,1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+}

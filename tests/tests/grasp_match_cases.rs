@@ -15,10 +15,22 @@ struct Case {
 
 impl Case {
     fn load() -> Self {
-        Self { t: candle_core::safetensors::load(fixture("grasp-match/grasp_cases.safetensors"), &Device::Cpu).unwrap() }
+        Self {
+            t: candle_core::safetensors::load(
+                fixture("grasp-match/grasp_cases.safetensors"),
+                &Device::Cpu,
+            )
+            .unwrap(),
+        }
     }
     fn f64s(&self, k: &str) -> Vec<f64> {
-        self.t[k].to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        self.t[k]
+            .to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
     }
     fn dims(&self, k: &str) -> Vec<usize> {
         self.t[k].dims().to_vec()
@@ -28,12 +40,23 @@ impl Case {
         Intrinsics::from_k([[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]).unwrap()
     }
     fn cloud(&self) -> PointCloud {
-        PointCloud { points: self.f64s("pc").chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(), pixels: vec![] }
+        PointCloud {
+            points: self
+                .f64s("pc")
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            pixels: vec![],
+        }
     }
     fn grasps(&self) -> Vec<CameraFromGrasp> {
         self.f64s("grasps")
             .chunks_exact(16)
-            .map(|m| CameraFromGrasp::from_matrix_unchecked([0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]])))
+            .map(|m| {
+                CameraFromGrasp::from_matrix_unchecked(
+                    [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]),
+                )
+            })
             .collect()
     }
 }
@@ -45,7 +68,11 @@ fn depth_to_cloud_matches() {
     let depth = DepthImage {
         width: dims[1],
         height: dims[0],
-        data: c.t["depth"].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        data: c.t["depth"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
     };
     let ours = depth.to_cloud(&c.intrinsics());
     let want = c.cloud();
@@ -72,7 +99,11 @@ fn grasp_points_and_pixels_match() {
     for (i, g) in grasps.iter().enumerate() {
         let gp = index.grasp_point(g, &MatchOptions::default().gripper);
         for j in 0..3 {
-            assert!((gp.point[j] - want_pts[3 * i + j]).abs() <= 1e-6, "grasp {i} point {:?}", gp.point);
+            assert!(
+                (gp.point[j] - want_pts[3 * i + j]).abs() <= 1e-6,
+                "grasp {i} point {:?}",
+                gp.point
+            );
         }
         assert_eq!(gp.cloud_index as f64, rows[i], "grasp {i} cloud row");
         match gp.source {
@@ -81,12 +112,18 @@ fn grasp_points_and_pixels_match() {
                 assert_eq!(count as f64, counts[i], "grasp {i} in-volume count");
             }
             PointSource::Fallback { .. } => {
-                assert_eq!(fallback[i], 1.0, "grasp {i} should have points in its volume");
+                assert_eq!(
+                    fallback[i], 1.0,
+                    "grasp {i} should have points in its volume"
+                );
                 assert_eq!(counts[i], 0.0);
             }
         }
         let px = k.project(gp.point, 1e-6).unwrap();
-        assert!((px[0] - want_px[2 * i]).abs() <= 1e-4 && (px[1] - want_px[2 * i + 1]).abs() <= 1e-4, "grasp {i} pixel");
+        assert!(
+            (px[0] - want_px[2 * i]).abs() <= 1e-4 && (px[1] - want_px[2 * i + 1]).abs() <= 1e-4,
+            "grasp {i} pixel"
+        );
     }
 }
 
@@ -97,25 +134,50 @@ fn predicted_points_choose_the_reference_grasp() {
     let pts = c.f64s("pred_points_px");
     let want = c.f64s("pred_grasp_idx");
     for (i, w) in want.iter().enumerate() {
-        let r = match_grasp(&cloud, &k, &grasps, [pts[2 * i], pts[2 * i + 1]], &MatchOptions::default()).unwrap();
+        let r = match_grasp(
+            &cloud,
+            &k,
+            &grasps,
+            [pts[2 * i], pts[2 * i + 1]],
+            &MatchOptions::default(),
+        )
+        .unwrap();
         assert_eq!(r.chosen as f64, *w, "prediction {i}");
     }
 
     // End to end from the model's text, as `pred_grasp` does it.
     let json = read_json("grasp-match/grasp_cases.json");
     let size = &json["pred_grasp_image_size_WxH"];
-    let (w, h) = (size[0].as_u64().unwrap() as usize, size[1].as_u64().unwrap() as usize);
+    let (w, h) = (
+        size[0].as_u64().unwrap() as usize,
+        size[1].as_u64().unwrap() as usize,
+    );
     for case in json["pred_grasp"].as_array().unwrap() {
         let text = case["model_output"].as_str().unwrap();
-        let point = parse_point(text).point().unwrap_or_else(|| panic!("{text}"));
+        let point = parse_point(text)
+            .point()
+            .unwrap_or_else(|| panic!("{text}"));
         let (u, v) = point.to_pixels(w, h);
         let want_px = case["point_px"].as_array().unwrap();
-        assert!((u - want_px[0].as_f64().unwrap()).abs() < 1e-9 && (v - want_px[1].as_f64().unwrap()).abs() < 1e-9);
+        assert!(
+            (u - want_px[0].as_f64().unwrap()).abs() < 1e-9
+                && (v - want_px[1].as_f64().unwrap()).abs() < 1e-9
+        );
         let r = match_grasp(&cloud, &k, &grasps, [u, v], &MatchOptions::default()).unwrap();
-        assert_eq!(r.chosen as u64, case["grasp_idx"].as_u64().unwrap(), "{text}");
+        assert_eq!(
+            r.chosen as u64,
+            case["grasp_idx"].as_u64().unwrap(),
+            "{text}"
+        );
         let d0 = r.ranking[0].pixel_distance.unwrap();
         let d1 = r.ranking[1].pixel_distance.unwrap();
-        assert!((d0 - case["dist_px_best"].as_f64().unwrap()).abs() <= 1e-4, "{text}: best distance {d0}");
-        assert!((d1 - case["dist_px_second"].as_f64().unwrap()).abs() <= 1e-4, "{text}: second distance {d1}");
+        assert!(
+            (d0 - case["dist_px_best"].as_f64().unwrap()).abs() <= 1e-4,
+            "{text}: best distance {d0}"
+        );
+        assert!(
+            (d1 - case["dist_px_second"].as_f64().unwrap()).abs() <= 1e-4,
+            "{text}: second distance {d1}"
+        );
     }
 }
