@@ -310,8 +310,57 @@ impl Module for LayerNorm {
     }
 }
 
+/// `x * sigmoid(1.702 x)`, CLIP's activation. On CPU f32 one fused, parallel pass (the composed
+/// ops would make three passes, one of them single-threaded); elsewhere the composed ops.
 fn quick_gelu(x: &Tensor) -> candle_core::Result<Tensor> {
-    x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+    if x.device().is_cpu() && x.dtype() == DType::F32 {
+        x.contiguous()?.apply_op1(QuickGelu)
+    } else {
+        x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+    }
+}
+
+struct QuickGelu;
+
+impl candle_core::CustomOp1 for QuickGelu {
+    fn name(&self) -> &'static str {
+        "quick-gelu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (candle_core::CpuStorage::F32(v), Some((a, b))) =
+            (storage, layout.contiguous_offsets())
+        else {
+            candle_core::bail!("quick-gelu expects a contiguous f32 tensor")
+        };
+        let src = &v[a..b];
+        let mut dst = vec![0f32; src.len()];
+        dst.par_chunks_mut(1 << 14)
+            .zip(src.par_chunks(1 << 14))
+            .for_each(|(d, s)| {
+                for (d, &x) in d.iter_mut().zip(s) {
+                    *d = x / (1.0 + (-1.702 * x).exp());
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(dst), layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        // d/dx x s(ax) = s + a x s (1 - s), with s = sigmoid(ax).
+        let s = candle_nn::ops::sigmoid(&(arg * 1.702)?)?;
+        let ds = (&s + ((arg * 1.702)? * &s)?.mul(&(1.0 - &s)?)?)?;
+        Ok(Some(grad_res.mul(&ds)?))
+    }
 }
 
 /// Repeats each KV head `n` times contiguously (`repeat_interleave` on the head axis).
@@ -374,9 +423,8 @@ impl VitAttention {
         let v = split(self.wv.forward(kv_in)?, self.kv_heads, lk)?;
         let rep = self.heads / self.kv_heads;
         let (k, v) = (repeat_kv(k, rep)?, repeat_kv(v, rep)?);
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let att = (q.matmul(&k.t()?)? * scale)?;
-        let att = candle_nn::ops::softmax_last_dim(&att)?;
+        let q = (q * (1.0 / (self.head_dim as f64).sqrt()))?;
+        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
         let out = att.matmul(&v)?.to_dtype(dtype)?.transpose(1, 2)?.reshape((
             n,
             lq,
@@ -783,9 +831,8 @@ impl DecoderBlock {
         let lk = k.dim(2)?;
         let rep = nh / nkv;
         // GQA without copying K/V: the `rep` query heads of a group attend as one longer query.
-        let q = q.reshape((b, nkv, rep * l, hd))?;
-        let scale = 1.0 / (hd as f64).sqrt();
-        let mut att = (q.matmul(&k.t()?)? * scale)?;
+        let q = (q.reshape((b, nkv, rep * l, hd))? * (1.0 / (hd as f64).sqrt()))?;
+        let mut att = q.matmul(&k.t()?)?;
         if l > 1 {
             let mask: Vec<f32> = (0..l)
                 .flat_map(|i| {
