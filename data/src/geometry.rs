@@ -426,13 +426,19 @@ pub fn read_grasps(path: impl AsRef<Path>) -> Result<Vec<CameraFromGrasp>> {
             reason: format!("expected a list of 4x4 matrices: {e}"),
         })?
     } else {
-        let a = crate::npy::NpyArray::read(path)?;
-        a.expect_shape(path, "grasps", &[None, Some(4), Some(4)])?;
-        a.data
-            .chunks_exact(16)
-            .map(|m| [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]))
-            .collect()
+        return grasps_from_npy(&crate::npy::NpyArray::read(path)?, path);
     };
+    rigid_grasps(mats, path)
+}
+
+/// K x 4 x 4 grasps from a parsed `.npy` array, checked as by [`read_grasps`].
+pub fn grasps_from_npy(a: &crate::npy::NpyArray, path: &Path) -> Result<Vec<CameraFromGrasp>> {
+    a.expect_shape(path, "grasps", &[None, Some(4), Some(4)])?;
+    let mats = a.data.chunks_exact(16).map(|m| [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]])).collect();
+    rigid_grasps(mats, path)
+}
+
+fn rigid_grasps(mats: Vec<[[f64; 4]; 4]>, path: &Path) -> Result<Vec<CameraFromGrasp>> {
     mats.into_iter()
         .enumerate()
         .map(|(i, m)| {

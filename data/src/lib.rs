@@ -10,6 +10,7 @@ pub mod npy;
 pub mod points;
 pub mod preprocess;
 pub mod prompt;
+pub mod sample_scene;
 pub mod tokenizer;
 
 pub use cloud::{DepthImage, PointCloud, RgbdFrame};

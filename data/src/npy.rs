@@ -28,7 +28,12 @@ impl NpyArray {
             path: path.into(),
             reason: e.to_string(),
         })?;
-        Self::parse(&bytes).map_err(|reason| err(path, reason))
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses `.npy` bytes; `path` names the source in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
+        Self::parse(bytes).map_err(|reason| err(path, reason))
     }
 
     fn parse(bytes: &[u8]) -> std::result::Result<Self, String> {

@@ -309,10 +309,15 @@ pub fn graspmolmo_target(task: &str, description: &str, point: Point) -> String 
     )
 }
 
-/// The grasp description of a GraspMolmo answer (the quoted text after "described as follows:").
+/// The grasp description of an answer: the quoted text after "described as follows:" in
+/// GraspMolmo's format, else the text before the first point element (trimmed), if any.
 pub fn grasp_description(text: &str) -> Option<String> {
     let key = "described as follows: \"";
-    let start = text.find(key)? + key.len();
-    let end = text[start..].find("\".")?;
-    Some(text[start..start + end].to_string())
+    if let Some(start) = text.find(key).map(|i| i + key.len()) {
+        if let Some(end) = text[start..].find("\".") {
+            return Some(text[start..start + end].to_string());
+        }
+    }
+    let before = first_match(text).map_or(text, |m| &text[..text.find(m).unwrap_or(0)]).trim();
+    (!before.is_empty() && first_match(text).is_some()).then(|| before.to_string())
 }

@@ -6,9 +6,11 @@ pub mod draw;
 pub mod error;
 pub mod inputs;
 pub mod matcher;
+pub mod predictor;
 pub mod runner;
 
 pub use error::InferError;
+pub use predictor::{FrameRef, GraspPredictor, Outcome, PredictOptions, Prediction};
 pub use runner::{GenerateOutput, MolmoRunner, PointOut};
 
 pub type Result<T> = std::result::Result<T, InferError>;

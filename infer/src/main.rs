@@ -16,8 +16,10 @@ use graspmolmo_model::{Config, GenerationConfig, Sampling};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-const EXIT_CODES: &str =
-    "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field).";
+const EXIT_CODES: &str = "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field), 3 (predict, demo) the model's answer has no point.";
+
+/// Exit code of `predict` when an answer holds no point (the `NoPoint` outcome).
+const EXIT_NO_POINT: u8 = 3;
 
 #[derive(Parser)]
 #[command(name = "graspmolmo", version, about = "Task-oriented grasping with Molmo (GraspMolmo), in one binary.", after_help = EXIT_CODES)]
@@ -90,6 +92,44 @@ enum Command {
         #[arg(long)]
         model: PathBuf,
     },
+    /// Predict the grasp for a task: RGB-D frame + candidate grasps -> the chosen grasp and its description.
+    #[command(after_help = EXIT_CODES)]
+    Predict {
+        /// Hugging Face repo id (default allenai/GraspMolmo; found in the hub cache, HF_HUB_OFFLINE honoured) or a model folder.
+        #[arg(long, default_value = graspmolmo_weights::hub::DEFAULT_REPO)]
+        model: String,
+        /// Revision of a hub model (branch, tag or commit).
+        #[arg(long)]
+        revision: Option<String>,
+        #[command(flatten)]
+        frame: FrameArgs,
+        /// Candidate grasps, [K, 4, 4] .npy, camera frame, ACRONYM/Franka convention.
+        #[arg(long)]
+        grasps: PathBuf,
+        /// The task ("pour me some tea"); repeat for several tasks about the same frame (one image encoding).
+        #[arg(long, required = true)]
+        task: Vec<String>,
+        #[command(flatten)]
+        predict: PredictArgs,
+    },
+    /// Run predict on the sample scene built into the binary (a table with a mug, a knife and a bottle).
+    #[command(after_help = EXIT_CODES)]
+    Demo {
+        /// Hugging Face repo id or model folder (tests/fixtures/molmo-tiny-pointer works offline).
+        #[arg(long, default_value = graspmolmo_weights::hub::DEFAULT_REPO)]
+        model: String,
+        #[arg(long)]
+        revision: Option<String>,
+        #[arg(long, default_value = "pour me some tea")]
+        task: Vec<String>,
+        #[command(flatten)]
+        predict: PredictArgs,
+    },
+    /// Regenerate the procedural sample scene (rgb.png, depth.png, intrinsics.json, grasps.npy, camera_pose.json).
+    SampleScene {
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Pick the candidate grasp whose grasp point projects nearest a pixel (GraspMolmo's matcher).
     #[command(after_help = EXIT_CODES)]
     Match {
@@ -130,6 +170,42 @@ enum Command {
     /// Benchmarks, printed as tables.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(clap::Args)]
+struct FrameArgs {
+    /// RGB image (PNG or JPEG).
+    #[arg(long)]
+    rgb: PathBuf,
+    /// Depth image: 16-bit PNG or [H, W] .npy, same size as the RGB.
+    #[arg(long)]
+    depth: PathBuf,
+    /// Metres per depth unit (0.001 for millimetre PNGs).
+    #[arg(long, default_value_t = 0.001)]
+    depth_scale: f64,
+    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
+    #[arg(long)]
+    intrinsics: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct PredictArgs {
+    /// Prompt template: graspmolmo (the original) or molmo-point (the paper's Molmo baseline).
+    #[arg(long, default_value = "graspmolmo")]
+    template: String,
+    #[arg(long, default_value_t = 256)]
+    max_new_tokens: usize,
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: DtypeArg,
+    /// Drop candidates whose grasp point is a fallback farther than this (metres).
+    #[arg(long)]
+    max_fallback_distance: Option<f64>,
+    /// Write prediction.json and overlay.png (overlay_<i>.png for further tasks) into this folder.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the whole prediction as JSON (an array with several tasks).
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -213,9 +289,120 @@ fn open_image(path: &Path) -> anyhow::Result<RgbImage> {
     Ok(RgbImage::open(path).map_err(InferError::from)?)
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+/// Loads the model, runs the tasks, prints and writes the predictions; returns the exit code.
+fn predict_and_report(
+    model: &str,
+    revision: Option<&str>,
+    rgb: &RgbImage,
+    depth: &graspmolmo_data::DepthImage,
+    k: &graspmolmo_data::Intrinsics,
+    candidates: &[graspmolmo_data::CameraFromGrasp],
+    tasks: &[String],
+    args: &PredictArgs,
+) -> anyhow::Result<u8> {
+    use graspmolmo_data::{PromptTemplate, RgbdFrame};
+    use graspmolmo_infer::{FrameRef, GraspPredictor, Outcome, PredictOptions};
+    use graspmolmo_weights::hub::ModelSource;
+    let template = PromptTemplate::parse(&args.template)
+        .ok_or_else(|| InferError::Argument { what: "template", why: format!("{:?} is not graspmolmo or molmo-point", args.template) })?;
+    let frame = RgbdFrame::new(rgb.clone(), depth.clone(), *k).map_err(InferError::from)?;
+    let cloud = frame.cloud();
+    let options = PredictOptions {
+        template,
+        generation: GenerationConfig { max_new_tokens: args.max_new_tokens, ..Default::default() },
+        matching: graspmolmo_infer::matcher::MatchOptions { max_fallback_distance: args.max_fallback_distance, ..Default::default() },
+    };
+    if let Some(out) = &args.out {
+        if out.exists() && !out.is_dir() {
+            return Err(InferError::Argument { what: "out", why: format!("{} exists and is not a folder", out.display()) }.into());
+        }
+    }
+    let device = graspmolmo_model::default_device();
+    let predictor = GraspPredictor::load(&ModelSource::parse(model, revision), args.dtype.into(), &device, options)?;
+    let task_refs: Vec<&str> = tasks.iter().map(String::as_str).collect();
+    let preds = predictor.predict_many(FrameRef { rgb, cloud: &cloud, intrinsics: k }, &task_refs, &[candidates])?;
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        let json = if preds.len() == 1 { serde_json::to_vec_pretty(&preds[0])? } else { serde_json::to_vec_pretty(&preds)? };
+        graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json).map_err(InferError::from)?;
+        for (i, p) in preds.iter().enumerate() {
+            let (ranking, chosen) = match &p.outcome {
+                Outcome::Chosen { index, ranking, .. } => (ranking.as_slice(), Some(&candidates[*index])),
+                Outcome::NoPoint { .. } => (&[][..], None),
+            };
+            let drawn = graspmolmo_infer::draw::draw_match(rgb, k, ranking, chosen, p.point.as_ref().and_then(|q| q.pixel), &predictor.options.matching.gripper);
+            let name = if i == 0 { "overlay.png".to_string() } else { format!("overlay_{i}.png") };
+            graspmolmo_weights::fsutil::write_atomic(&out.join(name), &drawn.encode_png().map_err(InferError::from)?).map_err(InferError::from)?;
+        }
+    }
+    if args.json {
+        if preds.len() == 1 {
+            println!("{}", serde_json::to_string(&preds[0])?);
+        } else {
+            println!("{}", serde_json::to_string(&preds)?);
+        }
+    } else {
+        for p in &preds {
+            println!("task: {}", p.task);
+            match &p.outcome {
+                Outcome::Chosen { index, pose, .. } => {
+                    if let Some(d) = &p.description {
+                        println!("  description: {d}");
+                    }
+                    if let Some(pt) = &p.point {
+                        let px = pt.pixel.unwrap_or([f64::NAN; 2]);
+                        println!("  point: x={} y={} (pixel {:.1}, {:.1})", pt.x, pt.y, px[0], px[1]);
+                    }
+                    println!("  chosen grasp {index} (camera frame):");
+                    for row in pose {
+                        println!("    {:>10.6} {:>10.6} {:>10.6} {:>10.6}", row[0], row[1], row[2], row[3]);
+                    }
+                }
+                Outcome::NoPoint { raw_text, reason } => println!("  no point: {reason}\n  answer: {raw_text:?}"),
+            }
+        }
+    }
+    Ok(if preds.iter().any(|p| p.chosen().is_none()) { EXIT_NO_POINT } else { 0 })
+}
+
+fn run(cli: Cli) -> anyhow::Result<u8> {
     let device = graspmolmo_model::default_device();
     match cli.command {
+        Command::Predict { model, revision, frame, grasps, task, predict } => {
+            use graspmolmo_data::{geometry::read_grasps, DepthImage, Intrinsics};
+            let rgb = open_image(&frame.rgb)?;
+            let depth = DepthImage::open(&frame.depth, frame.depth_scale).map_err(InferError::from)?;
+            let k = Intrinsics::from_file(&frame.intrinsics).map_err(InferError::from)?;
+            let candidates = read_grasps(&grasps).map_err(InferError::from)?;
+            return predict_and_report(&model, revision.as_deref(), &rgb, &depth, &k, &candidates, &task, &predict);
+        }
+        Command::Demo { model, revision, task, predict } => {
+            use graspmolmo_data::{DepthImage, Intrinsics};
+            use graspmolmo_data::{geometry::grasps_from_npy, npy::NpyArray};
+            let [rgb, depth, intrinsics, grasps] = SAMPLE_SCENE;
+            let rgb = RgbImage::decode(rgb).map_err(InferError::from)?;
+            let depth = DepthImage::decode_png(depth, 0.001).map_err(InferError::from)?;
+            let k = Intrinsics::from_json(std::str::from_utf8(intrinsics)?).map_err(InferError::from)?;
+            let name = Path::new("sample-scene/grasps.npy");
+            let candidates = grasps_from_npy(&NpyArray::from_bytes(grasps, name).map_err(InferError::from)?, name).map_err(InferError::from)?;
+            let mut predict = predict;
+            if predict.out.is_none() {
+                predict.out = Some(PathBuf::from("graspmolmo-demo"));
+            }
+            let code = predict_and_report(&model, revision.as_deref(), &rgb, &depth, &k, &candidates, &task, &predict)?;
+            if let Some(out) = &predict.out {
+                eprintln!("wrote {} and {}", out.join("prediction.json").display(), out.join("overlay.png").display());
+            }
+            return Ok(code);
+        }
+        Command::SampleScene { out } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let scene = graspmolmo_data::sample_scene::generate();
+            for (name, bytes) in graspmolmo_data::sample_scene::files(&scene).map_err(InferError::from)? {
+                graspmolmo_weights::fsutil::write_atomic(&out.join(name), &bytes).map_err(InferError::from)?;
+            }
+            eprintln!("wrote the sample scene ({} candidate grasps) to {}", scene.grasps.len(), out.display());
+        }
         Command::Generate {
             model,
             image,
@@ -501,14 +688,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
     }
-    Ok(())
+    Ok(0)
 }
+
+/// The sample scene's files, built into the binary (`assets/sample-scene`, made by `graspmolmo sample-scene`).
+const SAMPLE_SCENE: [&[u8]; 4] = [
+    include_bytes!("../../assets/sample-scene/rgb.png"),
+    include_bytes!("../../assets/sample-scene/depth.png"),
+    include_bytes!("../../assets/sample-scene/intrinsics.json"),
+    include_bytes!("../../assets/sample-scene/grasps.npy"),
+];
+
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging(cli.verbose);
     match run(cli).context("graspmolmo failed") {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("error: {}", e.root_cause());
             let code = e

@@ -5,9 +5,10 @@
 //! The model crate describes what it needs as a list of [`TensorSpec`]s (recorded by building the
 //! module tree on a [`ShapeRecorder`]); this crate compares that list with the files and loads.
 
-mod checkpoint;
+pub mod checkpoint;
 mod error;
 pub mod fsutil;
+pub mod hub;
 mod recorder;
 mod synthetic;
 
