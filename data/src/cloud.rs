@@ -70,9 +70,15 @@ impl DepthImage {
                 a.data.iter().map(|&v| (v * scale) as f32).collect(),
             )
         } else {
-            let bytes = std::fs::read(path).map_err(|e| DataError::Read { path: path.into(), reason: e.to_string() })?;
+            let bytes = std::fs::read(path).map_err(|e| DataError::Read {
+                path: path.into(),
+                reason: e.to_string(),
+            })?;
             let d = Self::decode_png(&bytes, scale).map_err(|e| match e {
-                DataError::Image { reason, .. } => DataError::Image { path: path.into(), reason },
+                DataError::Image { reason, .. } => DataError::Image {
+                    path: path.into(),
+                    reason,
+                },
                 other => other,
             })?;
             (d.width, d.height, d.data)
@@ -89,18 +95,36 @@ impl DepthImage {
 
     /// Decodes a single-channel PNG (16-bit, or 8-bit widened) whose values times `scale` are metres.
     pub fn decode_png(bytes: &[u8], scale: f64) -> Result<Self> {
-        let err = |reason: String| DataError::Image { path: "<depth png>".into(), reason };
+        let err = |reason: String| DataError::Image {
+            path: "<depth png>".into(),
+            reason,
+        };
         let img = ::image::load_from_memory(bytes).map_err(|e| err(e.to_string()))?;
         let gray = match img {
             ::image::DynamicImage::ImageLuma16(g) => g,
-            ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => img.to_luma16(),
-            other => return Err(err(format!("a depth PNG must be single-channel 16-bit, found {:?}", other.color()))),
+            ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => {
+                img.to_luma16()
+            }
+            other => {
+                return Err(err(format!(
+                    "a depth PNG must be single-channel 16-bit, found {:?}",
+                    other.color()
+                )))
+            }
         };
         let (width, height) = (gray.width() as usize, gray.height() as usize);
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { width, height });
         }
-        Ok(Self { width, height, data: gray.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect() })
+        Ok(Self {
+            width,
+            height,
+            data: gray
+                .into_raw()
+                .into_iter()
+                .map(|v| (v as f64 * scale) as f32)
+                .collect(),
+        })
     }
 
     /// `depth_to_pc`: every pixel with depth > 0 (NaN dropped; +inf kept as the reference keeps it),

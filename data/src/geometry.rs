@@ -434,7 +434,11 @@ pub fn read_grasps(path: impl AsRef<Path>) -> Result<Vec<CameraFromGrasp>> {
 /// K x 4 x 4 grasps from a parsed `.npy` array, checked as by [`read_grasps`].
 pub fn grasps_from_npy(a: &crate::npy::NpyArray, path: &Path) -> Result<Vec<CameraFromGrasp>> {
     a.expect_shape(path, "grasps", &[None, Some(4), Some(4)])?;
-    let mats = a.data.chunks_exact(16).map(|m| [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]])).collect();
+    let mats = a
+        .data
+        .chunks_exact(16)
+        .map(|m| [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]))
+        .collect();
     rigid_grasps(mats, path)
 }
 

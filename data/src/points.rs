@@ -318,6 +318,8 @@ pub fn grasp_description(text: &str) -> Option<String> {
             return Some(text[start..start + end].to_string());
         }
     }
-    let before = first_match(text).map_or(text, |m| &text[..text.find(m).unwrap_or(0)]).trim();
+    let before = first_match(text)
+        .map_or(text, |m| &text[..text.find(m).unwrap_or(0)])
+        .trim();
     (!before.is_empty() && first_match(text).is_some()).then(|| before.to_string())
 }

@@ -24,7 +24,11 @@ pub struct SampleScene {
 
 impl SampleScene {
     pub fn depth(&self) -> DepthImage {
-        DepthImage { width: WIDTH, height: HEIGHT, data: self.depth_mm.iter().map(|&d| d as f32 * 0.001).collect() }
+        DepthImage {
+            width: WIDTH,
+            height: HEIGHT,
+            data: self.depth_mm.iter().map(|&d| d as f32 * 0.001).collect(),
+        }
     }
 }
 
@@ -43,7 +47,11 @@ fn dot(a: V3, b: V3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: V3, b: V3) -> V3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn norm(a: V3) -> V3 {
     scale(a, 1.0 / dot(a, a).sqrt())
@@ -52,7 +60,12 @@ fn norm(a: V3) -> V3 {
 /// Scene primitives in the world frame (z up, table top at z = 0).
 enum Shape {
     /// Vertical capped cylinder: centre (x, y), z range, radius.
-    Cylinder { c: [f64; 2], z0: f64, z1: f64, r: f64 },
+    Cylinder {
+        c: [f64; 2],
+        z0: f64,
+        z1: f64,
+        r: f64,
+    },
     /// Axis-aligned box.
     Box { lo: V3, hi: V3 },
 }
@@ -65,15 +78,65 @@ struct Object {
 fn objects() -> Vec<Object> {
     vec![
         // Mug: body, handle on +x.
-        Object { shape: Shape::Cylinder { c: [-0.12, 0.05], z0: 0.0, z1: 0.095, r: 0.038 }, colour: [0.85, 0.85, 0.8] },
-        Object { shape: Shape::Box { lo: [-0.084, 0.045, 0.02], hi: [-0.058, 0.055, 0.08] }, colour: [0.8, 0.8, 0.75] },
+        Object {
+            shape: Shape::Cylinder {
+                c: [-0.12, 0.05],
+                z0: 0.0,
+                z1: 0.095,
+                r: 0.038,
+            },
+            colour: [0.85, 0.85, 0.8],
+        },
+        Object {
+            shape: Shape::Box {
+                lo: [-0.084, 0.045, 0.02],
+                hi: [-0.058, 0.055, 0.08],
+            },
+            colour: [0.8, 0.8, 0.75],
+        },
         // Knife: blade and handle lying on the table.
-        Object { shape: Shape::Box { lo: [0.0, -0.09, 0.0], hi: [0.11, -0.075, 0.004] }, colour: [0.75, 0.78, 0.82] },
-        Object { shape: Shape::Box { lo: [0.11, -0.093, 0.0], hi: [0.21, -0.072, 0.018] }, colour: [0.2, 0.12, 0.08] },
+        Object {
+            shape: Shape::Box {
+                lo: [0.0, -0.09, 0.0],
+                hi: [0.11, -0.075, 0.004],
+            },
+            colour: [0.75, 0.78, 0.82],
+        },
+        Object {
+            shape: Shape::Box {
+                lo: [0.11, -0.093, 0.0],
+                hi: [0.21, -0.072, 0.018],
+            },
+            colour: [0.2, 0.12, 0.08],
+        },
         // Bottle: body, neck, cap.
-        Object { shape: Shape::Cylinder { c: [0.14, 0.11], z0: 0.0, z1: 0.17, r: 0.035 }, colour: [0.15, 0.5, 0.25] },
-        Object { shape: Shape::Cylinder { c: [0.14, 0.11], z0: 0.17, z1: 0.225, r: 0.014 }, colour: [0.15, 0.5, 0.25] },
-        Object { shape: Shape::Cylinder { c: [0.14, 0.11], z0: 0.225, z1: 0.24, r: 0.016 }, colour: [0.8, 0.1, 0.1] },
+        Object {
+            shape: Shape::Cylinder {
+                c: [0.14, 0.11],
+                z0: 0.0,
+                z1: 0.17,
+                r: 0.035,
+            },
+            colour: [0.15, 0.5, 0.25],
+        },
+        Object {
+            shape: Shape::Cylinder {
+                c: [0.14, 0.11],
+                z0: 0.17,
+                z1: 0.225,
+                r: 0.014,
+            },
+            colour: [0.15, 0.5, 0.25],
+        },
+        Object {
+            shape: Shape::Cylinder {
+                c: [0.14, 0.11],
+                z0: 0.225,
+                z1: 0.24,
+                r: 0.016,
+            },
+            colour: [0.8, 0.1, 0.1],
+        },
     ]
 }
 
@@ -134,13 +197,18 @@ fn intersect(shape: &Shape, o: V3, d: V3) -> Option<(f64, V3)> {
 
 /// The camera: OpenCV axes, looking at the objects from the front and above.
 pub fn camera() -> (Intrinsics, WorldFromCamera) {
-    let k = Intrinsics { k: [[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]] };
+    let k = Intrinsics {
+        k: [[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]],
+    };
     let eye = [0.0, -0.55, 0.45];
     let target = [0.0, 0.02, 0.06];
     let z = norm(sub(target, eye));
     let x = norm(cross(z, [0.0, 0.0, 1.0]));
     let y = cross(z, x);
-    let pose = Transform::<World, Camera>::from_parts([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]], eye);
+    let pose = Transform::<World, Camera>::from_parts(
+        [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]],
+        eye,
+    );
     (k, pose)
 }
 
@@ -162,10 +230,15 @@ fn grasp_at(centre: V3, approach: V3, closing: V3) -> Transform<World, crate::ge
     let x = norm(sub(closing, scale(z, dot(closing, z))));
     let y = cross(z, x);
     let t = sub(centre, scale(z, 0.089));
-    Transform::from_parts([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]], t)
+    Transform::from_parts(
+        [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]],
+        t,
+    )
 }
 
-fn candidate_grasps(rng: &mut Rng) -> Vec<(Transform<World, crate::geometry::Grasp>, &'static str)> {
+fn candidate_grasps(
+    rng: &mut Rng,
+) -> Vec<(Transform<World, crate::geometry::Grasp>, &'static str)> {
     let mut out = Vec::new();
     let tau = std::f64::consts::TAU;
     // Mug body: side grasps across the body from the front half, and rim grasps from above.
@@ -174,41 +247,86 @@ fn candidate_grasps(rng: &mut Rng) -> Vec<(Transform<World, crate::geometry::Gra
         let h = 0.02 + 0.06 * rng.next();
         let dir = [a.cos(), a.sin(), 0.0];
         let centre = [-0.12, 0.05, h];
-        out.push((grasp_at(centre, scale(dir, -1.0), cross(dir, [0.0, 0.0, 1.0])), "mug"));
+        out.push((
+            grasp_at(centre, scale(dir, -1.0), cross(dir, [0.0, 0.0, 1.0])),
+            "mug",
+        ));
     }
     for _ in 0..30 {
         let a = tau * rng.next();
-        let rim = [-0.12 + 0.038 * a.cos(), 0.05 + 0.038 * a.sin(), 0.095 - 0.02];
-        out.push((grasp_at(rim, [0.0, 0.0, -1.0], [a.cos(), a.sin(), 0.0]), "mug"));
+        let rim = [
+            -0.12 + 0.038 * a.cos(),
+            0.05 + 0.038 * a.sin(),
+            0.095 - 0.02,
+        ];
+        out.push((
+            grasp_at(rim, [0.0, 0.0, -1.0], [a.cos(), a.sin(), 0.0]),
+            "mug",
+        ));
     }
     // Mug handle: pinch its sides, approaching from outside or from above.
     for _ in 0..40 {
         let h = 0.03 + 0.04 * rng.next();
         let centre = [-0.071, 0.05, h];
         if rng.next() < 0.5 {
-            out.push((grasp_at(centre, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]), "mug-handle"));
+            out.push((
+                grasp_at(centre, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+                "mug-handle",
+            ));
         } else {
-            out.push((grasp_at([-0.071, 0.05, 0.08 - 0.01 * rng.next()], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]), "mug-handle"));
+            out.push((
+                grasp_at(
+                    [-0.071, 0.05, 0.08 - 0.01 * rng.next()],
+                    [0.0, 0.0, -1.0],
+                    [0.0, 1.0, 0.0],
+                ),
+                "mug-handle",
+            ));
         }
     }
     // Knife: top-down across the handle and the blade.
     for _ in 0..60 {
         let u = rng.next();
-        let (x, zt, obj) = if u < 0.6 { (0.115 + 0.09 * rng.next(), 0.018, "knife") } else { (0.01 + 0.09 * rng.next(), 0.004, "knife") };
+        let (x, zt, obj) = if u < 0.6 {
+            (0.115 + 0.09 * rng.next(), 0.018, "knife")
+        } else {
+            (0.01 + 0.09 * rng.next(), 0.004, "knife")
+        };
         let tilt = 0.3 * (rng.next() - 0.5);
-        out.push((grasp_at([x, -0.0825, zt - 0.01], [tilt, 0.0, -1.0], [0.0, 1.0, 0.0]), obj));
+        out.push((
+            grasp_at([x, -0.0825, zt - 0.01], [tilt, 0.0, -1.0], [0.0, 1.0, 0.0]),
+            obj,
+        ));
     }
     // Bottle: side grasps on body and neck, and the cap from above.
     for _ in 0..80 {
         let a = 1.5 * std::f64::consts::PI + 0.8 * std::f64::consts::PI * (rng.next() - 0.5);
         let neck = rng.next() < 0.3;
-        let h = if neck { 0.175 + 0.045 * rng.next() } else { 0.03 + 0.12 * rng.next() };
+        let h = if neck {
+            0.175 + 0.045 * rng.next()
+        } else {
+            0.03 + 0.12 * rng.next()
+        };
         let dir = [a.cos(), a.sin(), 0.0];
-        out.push((grasp_at([0.14, 0.11, h], scale(dir, -1.0), cross(dir, [0.0, 0.0, 1.0])), "bottle"));
+        out.push((
+            grasp_at(
+                [0.14, 0.11, h],
+                scale(dir, -1.0),
+                cross(dir, [0.0, 0.0, 1.0]),
+            ),
+            "bottle",
+        ));
     }
     for _ in 0..10 {
         let a = tau * rng.next();
-        out.push((grasp_at([0.14, 0.11, 0.23], [0.0, 0.0, -1.0], [a.cos(), a.sin(), 0.0]), "bottle"));
+        out.push((
+            grasp_at(
+                [0.14, 0.11, 0.23],
+                [0.0, 0.0, -1.0],
+                [a.cos(), a.sin(), 0.0],
+            ),
+            "bottle",
+        ));
     }
     out
 }
@@ -225,7 +343,11 @@ pub fn generate() -> SampleScene {
     let cam_z = pose.axis(2);
     for v in 0..HEIGHT {
         for u in 0..WIDTH {
-            let dc = [(u as f64 - k.k[0][2]) / k.k[0][0], (v as f64 - k.k[1][2]) / k.k[1][1], 1.0];
+            let dc = [
+                (u as f64 - k.k[0][2]) / k.k[0][0],
+                (v as f64 - k.k[1][2]) / k.k[1][1],
+                1.0,
+            ];
             let d = norm([0, 1, 2].map(|i| r[i][0] * dc[0] + r[i][1] * dc[1] + r[i][2] * dc[2]));
             let mut hit: Option<(f64, V3, [f64; 3])> = None;
             for o in &objs {
@@ -239,9 +361,18 @@ pub fn generate() -> SampleScene {
             if d[2] < 0.0 {
                 let t = -eye[2] / d[2];
                 let p = add(eye, scale(d, t));
-                if p[0].abs() < 0.5 && p[1] > -0.3 && p[1] < 0.4 && hit.is_none_or(|(bt, _, _)| t < bt) {
-                    let grid = ((p[0] * 20.0).floor() as i64 + (p[1] * 20.0).floor() as i64).rem_euclid(2) as f64;
-                    hit = Some((t, [0.0, 0.0, 1.0], [0.55 + 0.04 * grid, 0.4 + 0.03 * grid, 0.25]));
+                if p[0].abs() < 0.5
+                    && p[1] > -0.3
+                    && p[1] < 0.4
+                    && hit.is_none_or(|(bt, _, _)| t < bt)
+                {
+                    let grid = ((p[0] * 20.0).floor() as i64 + (p[1] * 20.0).floor() as i64)
+                        .rem_euclid(2) as f64;
+                    hit = Some((
+                        t,
+                        [0.0, 0.0, 1.0],
+                        [0.55 + 0.04 * grid, 0.4 + 0.03 * grid, 0.25],
+                    ));
                 }
             }
             let i = v * WIDTH + u;
@@ -261,10 +392,16 @@ pub fn generate() -> SampleScene {
     }
     let mut rng = Rng(0x5eed_1234_abcd_0001);
     let camera_from_world = pose.inverse();
-    let (grasps, grasp_objects): (Vec<_>, Vec<_>) =
-        candidate_grasps(&mut rng).into_iter().map(|(g, o)| (camera_from_world.compose(&g), o)).unzip();
+    let (grasps, grasp_objects): (Vec<_>, Vec<_>) = candidate_grasps(&mut rng)
+        .into_iter()
+        .map(|(g, o)| (camera_from_world.compose(&g), o))
+        .unzip();
     SampleScene {
-        rgb: RgbImage { width: WIDTH, height: HEIGHT, data: rgb },
+        rgb: RgbImage {
+            width: WIDTH,
+            height: HEIGHT,
+            data: rgb,
+        },
         depth_mm: depth,
         intrinsics: k,
         world_from_camera: pose,
@@ -277,7 +414,11 @@ pub fn generate() -> SampleScene {
 /// `grasps.npy` ([K, 4, 4] camera frame), `camera_pose.json` (world-from-camera).
 pub fn files(scene: &SampleScene) -> crate::Result<Vec<(&'static str, Vec<u8>)>> {
     let mut depth_png = std::io::Cursor::new(Vec::new());
-    let bytes: Vec<u8> = scene.depth_mm.iter().flat_map(|d| d.to_ne_bytes()).collect();
+    let bytes: Vec<u8> = scene
+        .depth_mm
+        .iter()
+        .flat_map(|d| d.to_ne_bytes())
+        .collect();
     ::image::write_buffer_with_format(
         &mut depth_png,
         &bytes,
@@ -286,16 +427,37 @@ pub fn files(scene: &SampleScene) -> crate::Result<Vec<(&'static str, Vec<u8>)>>
         ::image::ExtendedColorType::L16,
         ::image::ImageFormat::Png,
     )
-    .map_err(|e| crate::DataError::Image { path: "depth.png".into(), reason: e.to_string() })?;
+    .map_err(|e| crate::DataError::Image {
+        path: "depth.png".into(),
+        reason: e.to_string(),
+    })?;
     let k = scene.intrinsics.k;
     let intr = serde_json::json!({"fx": k[0][0], "fy": k[1][1], "cx": k[0][2], "cy": k[1][2]});
-    let flat: Vec<f64> = scene.grasps.iter().flat_map(|g| g.m.iter().flatten().copied().collect::<Vec<_>>()).collect();
+    let flat: Vec<f64> = scene
+        .grasps
+        .iter()
+        .flat_map(|g| g.m.iter().flatten().copied().collect::<Vec<_>>())
+        .collect();
     let grasps = crate::npy::encode_f64("grasps.npy".as_ref(), &[scene.grasps.len(), 4, 4], &flat)?;
     Ok(vec![
         ("rgb.png", scene.rgb.encode_png()?),
         ("depth.png", depth_png.into_inner()),
-        ("intrinsics.json", format!("{}\n", serde_json::to_string_pretty(&intr).unwrap_or_default()).into_bytes()),
+        (
+            "intrinsics.json",
+            format!(
+                "{}\n",
+                serde_json::to_string_pretty(&intr).unwrap_or_default()
+            )
+            .into_bytes(),
+        ),
         ("grasps.npy", grasps),
-        ("camera_pose.json", format!("{}\n", serde_json::to_string_pretty(&scene.world_from_camera.m).unwrap_or_default()).into_bytes()),
+        (
+            "camera_pose.json",
+            format!(
+                "{}\n",
+                serde_json::to_string_pretty(&scene.world_from_camera.m).unwrap_or_default()
+            )
+            .into_bytes(),
+        ),
     ])
 }

@@ -290,49 +290,107 @@ fn open_image(path: &Path) -> anyhow::Result<RgbImage> {
 }
 
 /// Loads the model, runs the tasks, prints and writes the predictions; returns the exit code.
+/// The inputs of one prediction run, as read from files or the built-in scene.
+struct SceneFiles {
+    rgb: RgbImage,
+    depth: graspmolmo_data::DepthImage,
+    k: graspmolmo_data::Intrinsics,
+    candidates: Vec<graspmolmo_data::CameraFromGrasp>,
+}
+
 fn predict_and_report(
     model: &str,
     revision: Option<&str>,
-    rgb: &RgbImage,
-    depth: &graspmolmo_data::DepthImage,
-    k: &graspmolmo_data::Intrinsics,
-    candidates: &[graspmolmo_data::CameraFromGrasp],
+    scene: &SceneFiles,
     tasks: &[String],
     args: &PredictArgs,
 ) -> anyhow::Result<u8> {
     use graspmolmo_data::{PromptTemplate, RgbdFrame};
     use graspmolmo_infer::{FrameRef, GraspPredictor, Outcome, PredictOptions};
     use graspmolmo_weights::hub::ModelSource;
-    let template = PromptTemplate::parse(&args.template)
-        .ok_or_else(|| InferError::Argument { what: "template", why: format!("{:?} is not graspmolmo or molmo-point", args.template) })?;
+    let SceneFiles {
+        rgb,
+        depth,
+        k,
+        candidates,
+    } = scene;
+    let template = PromptTemplate::parse(&args.template).ok_or_else(|| InferError::Argument {
+        what: "template",
+        why: format!("{:?} is not graspmolmo or molmo-point", args.template),
+    })?;
     let frame = RgbdFrame::new(rgb.clone(), depth.clone(), *k).map_err(InferError::from)?;
     let cloud = frame.cloud();
     let options = PredictOptions {
         template,
-        generation: GenerationConfig { max_new_tokens: args.max_new_tokens, ..Default::default() },
-        matching: graspmolmo_infer::matcher::MatchOptions { max_fallback_distance: args.max_fallback_distance, ..Default::default() },
+        generation: GenerationConfig {
+            max_new_tokens: args.max_new_tokens,
+            ..Default::default()
+        },
+        matching: graspmolmo_infer::matcher::MatchOptions {
+            max_fallback_distance: args.max_fallback_distance,
+            ..Default::default()
+        },
     };
     if let Some(out) = &args.out {
         if out.exists() && !out.is_dir() {
-            return Err(InferError::Argument { what: "out", why: format!("{} exists and is not a folder", out.display()) }.into());
+            return Err(InferError::Argument {
+                what: "out",
+                why: format!("{} exists and is not a folder", out.display()),
+            }
+            .into());
         }
     }
     let device = graspmolmo_model::default_device();
-    let predictor = GraspPredictor::load(&ModelSource::parse(model, revision), args.dtype.into(), &device, options)?;
+    let predictor = GraspPredictor::load(
+        &ModelSource::parse(model, revision),
+        args.dtype.into(),
+        &device,
+        options,
+    )?;
     let task_refs: Vec<&str> = tasks.iter().map(String::as_str).collect();
-    let preds = predictor.predict_many(FrameRef { rgb, cloud: &cloud, intrinsics: k }, &task_refs, &[candidates])?;
+    let preds = predictor.predict_many(
+        FrameRef {
+            rgb,
+            cloud: &cloud,
+            intrinsics: k,
+        },
+        &task_refs,
+        &[candidates],
+    )?;
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-        let json = if preds.len() == 1 { serde_json::to_vec_pretty(&preds[0])? } else { serde_json::to_vec_pretty(&preds)? };
-        graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json).map_err(InferError::from)?;
+        let json = if preds.len() == 1 {
+            serde_json::to_vec_pretty(&preds[0])?
+        } else {
+            serde_json::to_vec_pretty(&preds)?
+        };
+        graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json)
+            .map_err(InferError::from)?;
         for (i, p) in preds.iter().enumerate() {
             let (ranking, chosen) = match &p.outcome {
-                Outcome::Chosen { index, ranking, .. } => (ranking.as_slice(), Some(&candidates[*index])),
+                Outcome::Chosen { index, ranking, .. } => {
+                    (ranking.as_slice(), Some(&candidates[*index]))
+                }
                 Outcome::NoPoint { .. } => (&[][..], None),
             };
-            let drawn = graspmolmo_infer::draw::draw_match(rgb, k, ranking, chosen, p.point.as_ref().and_then(|q| q.pixel), &predictor.options.matching.gripper);
-            let name = if i == 0 { "overlay.png".to_string() } else { format!("overlay_{i}.png") };
-            graspmolmo_weights::fsutil::write_atomic(&out.join(name), &drawn.encode_png().map_err(InferError::from)?).map_err(InferError::from)?;
+            let drawn = graspmolmo_infer::draw::draw_match(
+                rgb,
+                k,
+                ranking,
+                chosen,
+                p.point.as_ref().and_then(|q| q.pixel),
+                &predictor.options.matching.gripper,
+            );
+            let name = if i == 0 {
+                "overlay.png".to_string()
+            } else {
+                format!("overlay_{i}.png")
+            };
+            graspmolmo_weights::fsutil::write_atomic(
+                &out.join(name),
+                &drawn.encode_png().map_err(InferError::from)?,
+            )
+            .map_err(InferError::from)?;
         }
     }
     if args.json {
@@ -351,57 +409,121 @@ fn predict_and_report(
                     }
                     if let Some(pt) = &p.point {
                         let px = pt.pixel.unwrap_or([f64::NAN; 2]);
-                        println!("  point: x={} y={} (pixel {:.1}, {:.1})", pt.x, pt.y, px[0], px[1]);
+                        println!(
+                            "  point: x={} y={} (pixel {:.1}, {:.1})",
+                            pt.x, pt.y, px[0], px[1]
+                        );
                     }
                     println!("  chosen grasp {index} (camera frame):");
                     for row in pose {
-                        println!("    {:>10.6} {:>10.6} {:>10.6} {:>10.6}", row[0], row[1], row[2], row[3]);
+                        println!(
+                            "    {:>10.6} {:>10.6} {:>10.6} {:>10.6}",
+                            row[0], row[1], row[2], row[3]
+                        );
                     }
                 }
-                Outcome::NoPoint { raw_text, reason } => println!("  no point: {reason}\n  answer: {raw_text:?}"),
+                Outcome::NoPoint { raw_text, reason } => {
+                    println!("  no point: {reason}\n  answer: {raw_text:?}")
+                }
             }
         }
     }
-    Ok(if preds.iter().any(|p| p.chosen().is_none()) { EXIT_NO_POINT } else { 0 })
+    Ok(if preds.iter().any(|p| p.chosen().is_none()) {
+        EXIT_NO_POINT
+    } else {
+        0
+    })
 }
 
 fn run(cli: Cli) -> anyhow::Result<u8> {
     let device = graspmolmo_model::default_device();
     match cli.command {
-        Command::Predict { model, revision, frame, grasps, task, predict } => {
+        Command::Predict {
+            model,
+            revision,
+            frame,
+            grasps,
+            task,
+            predict,
+        } => {
             use graspmolmo_data::{geometry::read_grasps, DepthImage, Intrinsics};
             let rgb = open_image(&frame.rgb)?;
-            let depth = DepthImage::open(&frame.depth, frame.depth_scale).map_err(InferError::from)?;
+            let depth =
+                DepthImage::open(&frame.depth, frame.depth_scale).map_err(InferError::from)?;
             let k = Intrinsics::from_file(&frame.intrinsics).map_err(InferError::from)?;
             let candidates = read_grasps(&grasps).map_err(InferError::from)?;
-            return predict_and_report(&model, revision.as_deref(), &rgb, &depth, &k, &candidates, &task, &predict);
+            return predict_and_report(
+                &model,
+                revision.as_deref(),
+                &SceneFiles {
+                    rgb,
+                    depth,
+                    k,
+                    candidates,
+                },
+                &task,
+                &predict,
+            );
         }
-        Command::Demo { model, revision, task, predict } => {
-            use graspmolmo_data::{DepthImage, Intrinsics};
+        Command::Demo {
+            model,
+            revision,
+            task,
+            predict,
+        } => {
             use graspmolmo_data::{geometry::grasps_from_npy, npy::NpyArray};
+            use graspmolmo_data::{DepthImage, Intrinsics};
             let [rgb, depth, intrinsics, grasps] = SAMPLE_SCENE;
             let rgb = RgbImage::decode(rgb).map_err(InferError::from)?;
             let depth = DepthImage::decode_png(depth, 0.001).map_err(InferError::from)?;
-            let k = Intrinsics::from_json(std::str::from_utf8(intrinsics)?).map_err(InferError::from)?;
+            let k = Intrinsics::from_json(std::str::from_utf8(intrinsics)?)
+                .map_err(InferError::from)?;
             let name = Path::new("sample-scene/grasps.npy");
-            let candidates = grasps_from_npy(&NpyArray::from_bytes(grasps, name).map_err(InferError::from)?, name).map_err(InferError::from)?;
+            let candidates = grasps_from_npy(
+                &NpyArray::from_bytes(grasps, name).map_err(InferError::from)?,
+                name,
+            )
+            .map_err(InferError::from)?;
             let mut predict = predict;
             if predict.out.is_none() {
                 predict.out = Some(PathBuf::from("graspmolmo-demo"));
             }
-            let code = predict_and_report(&model, revision.as_deref(), &rgb, &depth, &k, &candidates, &task, &predict)?;
+            let code = predict_and_report(
+                &model,
+                revision.as_deref(),
+                &SceneFiles {
+                    rgb,
+                    depth,
+                    k,
+                    candidates,
+                },
+                &task,
+                &predict,
+            )?;
             if let Some(out) = &predict.out {
-                eprintln!("wrote {} and {}", out.join("prediction.json").display(), out.join("overlay.png").display());
+                eprintln!(
+                    "wrote {} and {}",
+                    out.join("prediction.json").display(),
+                    out.join("overlay.png").display()
+                );
             }
             return Ok(code);
         }
         Command::SampleScene { out } => {
-            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("cannot create {}", out.display()))?;
             let scene = graspmolmo_data::sample_scene::generate();
-            for (name, bytes) in graspmolmo_data::sample_scene::files(&scene).map_err(InferError::from)? {
-                graspmolmo_weights::fsutil::write_atomic(&out.join(name), &bytes).map_err(InferError::from)?;
+            for (name, bytes) in
+                graspmolmo_data::sample_scene::files(&scene).map_err(InferError::from)?
+            {
+                graspmolmo_weights::fsutil::write_atomic(&out.join(name), &bytes)
+                    .map_err(InferError::from)?;
             }
-            eprintln!("wrote the sample scene ({} candidate grasps) to {}", scene.grasps.len(), out.display());
+            eprintln!(
+                "wrote the sample scene ({} candidate grasps) to {}",
+                scene.grasps.len(),
+                out.display()
+            );
         }
         Command::Generate {
             model,
@@ -698,7 +820,6 @@ const SAMPLE_SCENE: [&[u8]; 4] = [
     include_bytes!("../../assets/sample-scene/intrinsics.json"),
     include_bytes!("../../assets/sample-scene/grasps.npy"),
 ];
-
 
 fn main() -> ExitCode {
     let cli = Cli::parse();

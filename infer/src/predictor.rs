@@ -5,7 +5,9 @@
 
 use candle_core::{DType, Device};
 use graspmolmo_data::points::grasp_description;
-use graspmolmo_data::{parse_point, CameraFromGrasp, Intrinsics, PointCloud, PointParse, PromptTemplate, RgbImage};
+use graspmolmo_data::{
+    parse_point, CameraFromGrasp, Intrinsics, PointCloud, PointParse, PromptTemplate, RgbImage,
+};
 use graspmolmo_model::GenerationConfig;
 use graspmolmo_weights::hub::{resolve, ModelSource};
 
@@ -26,7 +28,11 @@ pub struct PredictOptions {
 
 impl Default for PredictOptions {
     fn default() -> Self {
-        Self { template: PromptTemplate::GraspMolmo, generation: GenerationConfig::default(), matching: MatchOptions::default() }
+        Self {
+            template: PromptTemplate::GraspMolmo,
+            generation: GenerationConfig::default(),
+            matching: MatchOptions::default(),
+        }
     }
 }
 
@@ -35,7 +41,11 @@ impl Default for PredictOptions {
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum Outcome {
     /// A candidate was chosen: its index, its camera-frame pose (4x4 row-major), and the ranking.
-    Chosen { index: usize, pose: [[f64; 4]; 4], ranking: Vec<CandidateMatch> },
+    Chosen {
+        index: usize,
+        pose: [[f64; 4]; 4],
+        ranking: Vec<CandidateMatch>,
+    },
     /// The answer holds no usable point (`reason` says why); nothing was chosen.
     NoPoint { raw_text: String, reason: String },
 }
@@ -80,37 +90,68 @@ pub struct FrameRef<'a> {
 
 fn check_task(task: &str) -> Result<()> {
     if task.trim().is_empty() {
-        return Err(InferError::Argument { what: "task", why: "the task is empty".into() });
+        return Err(InferError::Argument {
+            what: "task",
+            why: "the task is empty".into(),
+        });
     }
     let n = task.chars().count();
     if n > MAX_TASK_CHARS {
-        return Err(InferError::Argument { what: "task", why: format!("the task has {n} characters; at most {MAX_TASK_CHARS} are accepted") });
+        return Err(InferError::Argument {
+            what: "task",
+            why: format!("the task has {n} characters; at most {MAX_TASK_CHARS} are accepted"),
+        });
     }
     Ok(())
 }
 
 impl GraspPredictor {
     /// Resolves the model (hub id or folder) and loads it.
-    pub fn load(source: &ModelSource, dtype: DType, device: &Device, options: PredictOptions) -> Result<Self> {
+    pub fn load(
+        source: &ModelSource,
+        dtype: DType,
+        device: &Device,
+        options: PredictOptions,
+    ) -> Result<Self> {
         let dir = resolve(source)?;
-        Ok(Self { runner: MolmoRunner::from_dir(&dir, dtype, device)?, options })
+        Ok(Self {
+            runner: MolmoRunner::from_dir(&dir, dtype, device)?,
+            options,
+        })
     }
 
     /// One task about one frame.
-    pub fn predict(&self, frame: FrameRef<'_>, task: &str, candidates: &[CameraFromGrasp]) -> Result<Prediction> {
+    pub fn predict(
+        &self,
+        frame: FrameRef<'_>,
+        task: &str,
+        candidates: &[CameraFromGrasp],
+    ) -> Result<Prediction> {
         Ok(self.predict_many(frame, &[task], &[candidates])?.remove(0))
     }
 
     /// Several tasks about one frame, with one vision encoding. `candidates` holds one set shared
     /// by every task, or one set per task (for example one per arm).
-    pub fn predict_many(&self, frame: FrameRef<'_>, tasks: &[&str], candidates: &[&[CameraFromGrasp]]) -> Result<Vec<Prediction>> {
+    pub fn predict_many(
+        &self,
+        frame: FrameRef<'_>,
+        tasks: &[&str],
+        candidates: &[&[CameraFromGrasp]],
+    ) -> Result<Vec<Prediction>> {
         if tasks.is_empty() {
-            return Err(InferError::Argument { what: "task", why: "no task given".into() });
+            return Err(InferError::Argument {
+                what: "task",
+                why: "no task given".into(),
+            });
         }
         if candidates.len() != 1 && candidates.len() != tasks.len() {
             return Err(InferError::Argument {
                 what: "candidates",
-                why: format!("{} candidate sets for {} tasks: give one set, or one per task", candidates.len(), tasks.len()),
+                why: format!(
+                    "{} candidate sets for {} tasks: give one set, or one per task",
+                    candidates.len(),
+                    tasks.len()
+                ),
             });
         }
         for t in tasks {
@@ -122,9 +163,17 @@ impl GraspPredictor {
         // Everything that can fail on the inputs fails before the model runs.
         let index = CloudIndex::build(frame.cloud)?;
         let (prepared, encoded) = self.runner.encode(frame.rgb)?;
-        let prompts: Vec<String> = tasks.iter().map(|t| self.options.template.render(t)).collect();
+        let prompts: Vec<String> = tasks
+            .iter()
+            .map(|t| self.options.template.render(t))
+            .collect();
         let prompt_refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
-        let outputs = self.runner.generate_many(&prepared, &encoded, &prompt_refs, &self.options.generation)?;
+        let outputs = self.runner.generate_many(
+            &prepared,
+            &encoded,
+            &prompt_refs,
+            &self.options.generation,
+        )?;
         let (w, h) = (frame.rgb.width, frame.rgb.height);
         tasks
             .iter()
@@ -137,11 +186,34 @@ impl GraspPredictor {
                 let (point, outcome) = match &parsed {
                     PointParse::Found { point, .. } => {
                         let (u, v) = point.to_pixels(w, h);
-                        let m = match_indexed(&index, frame.intrinsics, set, [u, v], &self.options.matching)?;
+                        let m = match_indexed(
+                            &index,
+                            frame.intrinsics,
+                            set,
+                            [u, v],
+                            &self.options.matching,
+                        )?;
                         let pose = set[m.chosen].m;
-                        (Some(PointOut { x: point.x, y: point.y, pixel: Some([u, v]) }), Outcome::Chosen { index: m.chosen, pose, ranking: m.ranking })
+                        (
+                            Some(PointOut {
+                                x: point.x,
+                                y: point.y,
+                                pixel: Some([u, v]),
+                            }),
+                            Outcome::Chosen {
+                                index: m.chosen,
+                                pose,
+                                ranking: m.ranking,
+                            },
+                        )
                     }
-                    other => (None, Outcome::NoPoint { raw_text: out.text.clone(), reason: no_point_reason(other) }),
+                    other => (
+                        None,
+                        Outcome::NoPoint {
+                            raw_text: out.text.clone(),
+                            reason: no_point_reason(other),
+                        },
+                    ),
                 };
                 Ok(Prediction {
                     task: task.to_string(),
@@ -161,8 +233,12 @@ fn no_point_reason(p: &PointParse) -> String {
     match p {
         PointParse::NoPoint => "no <point> or <points> element in the answer".into(),
         PointParse::Malformed { reason } => format!("the point element is malformed: {reason}"),
-        PointParse::MissingCoordinate { attribute } => format!("the point element has no {attribute} attribute"),
-        PointParse::BadNumber { attribute, value } => format!("{attribute} = {value:?} is not a number"),
+        PointParse::MissingCoordinate { attribute } => {
+            format!("the point element has no {attribute} attribute")
+        }
+        PointParse::BadNumber { attribute, value } => {
+            format!("{attribute} = {value:?} is not a number")
+        }
         PointParse::Found { .. } => String::new(),
     }
 }

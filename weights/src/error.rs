@@ -66,7 +66,12 @@ pub enum WeightsError {
     #[error("checkpoint does not match the model ({} problem(s)):\n  {}", .0.len(), .0.iter().map(|m| m.to_string()).collect::<Vec<_>>().join("\n  "))]
     Mismatch(Vec<Mismatch>),
     #[error("model {repo} (revision {revision}): cannot get {file}: {reason}")]
-    Hub { repo: String, revision: String, file: String, reason: String },
+    Hub {
+        repo: String,
+        revision: String,
+        file: String,
+        reason: String,
+    },
     #[error("tensor {name}: {source}")]
     Tensor {
         name: String,

@@ -30,7 +30,10 @@ impl ModelSource {
         if path.exists() || !looks_like_repo {
             ModelSource::Dir(path.to_path_buf())
         } else {
-            ModelSource::Hub { repo: spec.to_string(), revision: revision.unwrap_or("main").to_string() }
+            ModelSource::Hub {
+                repo: spec.to_string(),
+                revision: revision.unwrap_or("main").to_string(),
+            }
         }
     }
 }
@@ -45,11 +48,17 @@ pub fn cache_dir() -> PathBuf {
 
 /// True when `HF_HUB_OFFLINE` is set to 1/true/yes/on.
 pub fn offline() -> bool {
-    std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| matches!(v.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on"))
+    std::env::var("HF_HUB_OFFLINE")
+        .is_ok_and(|v| matches!(v.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on"))
 }
 
 fn hub_error(repo: &str, revision: &str, file: &str, reason: String) -> WeightsError {
-    WeightsError::Hub { repo: repo.into(), revision: revision.into(), file: file.into(), reason }
+    WeightsError::Hub {
+        repo: repo.into(),
+        revision: revision.into(),
+        file: file.into(),
+        reason,
+    }
 }
 
 /// A folder holding every file of the model: the folder itself, or the hub snapshot (downloaded
@@ -91,7 +100,9 @@ pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
                 .map_err(|e| hub_error(repo_id, revision, file, e.to_string()))?;
             api = Some(built.repo(repo.clone()));
         }
-        let Some(api) = api.as_ref() else { unreachable!("api was just built") };
+        let Some(api) = api.as_ref() else {
+            unreachable!("api was just built")
+        };
         match api.get(file) {
             Ok(p) => Ok(Some(p)),
             Err(_) if !required => Ok(None),
@@ -116,12 +127,22 @@ pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
         fetch(f, false)?;
     }
     if let Some(index) = fetch(crate::checkpoint::INDEX_FILE, false)? {
-        let text = std::fs::read_to_string(&index).map_err(|source| WeightsError::Io { path: index.clone(), source })?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| WeightsError::BadIndex { path: index.clone(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(&index).map_err(|source| WeightsError::Io {
+            path: index.clone(),
+            source,
+        })?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| WeightsError::BadIndex {
+                path: index.clone(),
+                reason: e.to_string(),
+            })?;
         let mut shards: Vec<String> = v["weight_map"]
             .as_object()
-            .map(|m| m.values().filter_map(|s| s.as_str().map(String::from)).collect())
+            .map(|m| {
+                m.values()
+                    .filter_map(|s| s.as_str().map(String::from))
+                    .collect()
+            })
             .unwrap_or_default();
         shards.sort();
         shards.dedup();

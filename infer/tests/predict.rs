@@ -1,0 +1,461 @@
+//! `graspmolmo predict` / `demo` end to end on the pointer fixture (a tiny Molmo whose greedy answer
+//! is a constant GraspMolmo-style point), resolved by repo id from a hub-cache layout offline; the
+//! `NoPoint` outcome of the random tiny model; offline errors; one encoding for several tasks.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use graspmolmo_data::npy::encode_f64;
+use graspmolmo_data::{CameraFromGrasp, Intrinsics, PointCloud, RgbImage};
+use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
+use graspmolmo_infer::{FrameRef, GraspPredictor, PredictOptions};
+use graspmolmo_tests::{fixture, read_json};
+use graspmolmo_weights::hub::ModelSource;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
+}
+
+/// A hub cache holding `model_dir` as `allenai/GraspMolmo` at a fake commit, like the Python tools lay it out.
+fn hub_cache(model_dir: &Path) -> tempfile::TempDir {
+    let home = tempfile::tempdir().unwrap();
+    let repo = home.path().join("hub/models--allenai--GraspMolmo");
+    let commit = "0123456789abcdef0123456789abcdef01234567";
+    let snap = repo.join("snapshots").join(commit);
+    std::fs::create_dir_all(&snap).unwrap();
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), commit).unwrap();
+    for e in std::fs::read_dir(model_dir).unwrap() {
+        let e = e.unwrap();
+        let name = e.file_name();
+        if name.to_string_lossy().ends_with(".json")
+            || name.to_string_lossy().ends_with(".safetensors")
+        {
+            std::fs::copy(e.path(), snap.join(&name)).unwrap();
+        }
+    }
+    home
+}
+
+/// The grasp-match scene as files: rgb.png, depth.npy (metres), K.json, grasps.npy.
+struct Scene {
+    dir: tempfile::TempDir,
+    t: HashMap<String, Tensor>,
+}
+
+impl Scene {
+    fn new() -> Self {
+        let t = candle_core::safetensors::load(
+            fixture("grasp-match/grasp_cases.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let s = Self {
+            dir: tempfile::tempdir().unwrap(),
+            t,
+        };
+        for key in ["depth", "grasps"] {
+            let path = s.path(&format!("{key}.npy"));
+            std::fs::write(
+                &path,
+                encode_f64(&path, s.t[key].dims(), &s.f64s(key)).unwrap(),
+            )
+            .unwrap();
+        }
+        let k = s.f64s("cam_K");
+        let kj =
+            serde_json::json!({"K": [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]});
+        std::fs::write(s.path("K.json"), kj.to_string()).unwrap();
+        std::fs::copy(fixture("grasp-match/rgb.png"), s.path("rgb.png")).unwrap();
+        s
+    }
+    fn path(&self, n: &str) -> PathBuf {
+        self.dir.path().join(n)
+    }
+    fn f64s(&self, k: &str) -> Vec<f64> {
+        self.t[k]
+            .to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+    fn cloud(&self) -> PointCloud {
+        PointCloud {
+            points: self
+                .f64s("pc")
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            pixels: vec![],
+        }
+    }
+    fn k(&self) -> Intrinsics {
+        let k = self.f64s("cam_K");
+        Intrinsics::from_k([[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]).unwrap()
+    }
+    fn grasps(&self) -> Vec<CameraFromGrasp> {
+        graspmolmo_data::geometry::read_grasps(self.path("grasps.npy")).unwrap()
+    }
+    fn predict(&self, model: &str, task: &str) -> Command {
+        self.predict_with(
+            model,
+            task,
+            &self.path("rgb.png"),
+            &self.path("depth.npy"),
+            &self.path("grasps.npy"),
+        )
+    }
+    fn predict_with(
+        &self,
+        model: &str,
+        task: &str,
+        rgb: &Path,
+        depth: &Path,
+        grasps: &Path,
+    ) -> Command {
+        let mut c = bin();
+        c.args([
+            "predict",
+            "--model",
+            model,
+            "--task",
+            task,
+            "--depth-scale",
+            "1",
+            "--json",
+        ]);
+        c.arg("--rgb").arg(rgb).arg("--depth").arg(depth);
+        c.arg("--intrinsics")
+            .arg(self.path("K.json"))
+            .arg("--grasps")
+            .arg(grasps);
+        c
+    }
+}
+
+/// The pointer fixture's case on `grasp-match/rgb.png`.
+fn pointer_case() -> serde_json::Value {
+    let out = read_json("molmo-tiny-pointer/outputs.json");
+    out["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["image"] == "grasp-match/rgb.png")
+        .expect("grasp-match case")
+        .clone()
+}
+
+#[test]
+fn predict_by_repo_id_from_the_hub_cache_offline() {
+    let case = pointer_case();
+    let scene = Scene::new();
+    let home = hub_cache(&fixture("molmo-tiny-pointer"));
+    let out = scene
+        .predict("allenai/GraspMolmo", case["task"].as_str().unwrap())
+        .env("HF_HOME", home.path())
+        .env_remove("HF_HUB_CACHE")
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let p: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(p["text"], case["greedy_text"]);
+    let want_tokens: Vec<u64> = case["greedy_new_tokens"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    let got_tokens: Vec<u64> = p["token_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(got_tokens, want_tokens);
+    let text = case["greedy_text"].as_str().unwrap();
+    let before_point = text[..text.find("<point").unwrap()].trim();
+    assert_eq!(p["description"].as_str(), Some(before_point));
+    let (x, y) = (
+        p["point"]["x"].as_f64().unwrap(),
+        p["point"]["y"].as_f64().unwrap(),
+    );
+    assert_eq!(
+        [x, y],
+        [
+            case["point_0_100"][0].as_f64().unwrap(),
+            case["point_0_100"][1].as_f64().unwrap()
+        ]
+    );
+    let px = [
+        p["point"]["pixel"][0].as_f64().unwrap(),
+        p["point"]["pixel"][1].as_f64().unwrap(),
+    ];
+    assert_eq!(
+        px,
+        [
+            case["point_px"][0].as_f64().unwrap(),
+            case["point_px"][1].as_f64().unwrap()
+        ]
+    );
+    // The chosen index is the matcher's answer on that point, computed here independently.
+    let independent = match_grasp(
+        &scene.cloud(),
+        &scene.k(),
+        &scene.grasps(),
+        px,
+        &MatchOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(p["outcome"]["status"], "chosen");
+    assert_eq!(
+        p["outcome"]["index"].as_u64().unwrap() as usize,
+        independent.chosen
+    );
+    assert_eq!(p["outcome"]["index"], case["grasp_match"]["grasp_idx"]);
+}
+
+#[test]
+fn random_model_reports_no_point() {
+    let scene = Scene::new();
+    let out = scene
+        .predict(fixture("molmo-tiny").to_str().unwrap(), "pour me some tea")
+        .args(["--max-new-tokens", "8"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let p: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(p["outcome"]["status"], "no_point");
+    assert_eq!(p["outcome"]["raw_text"], p["text"]);
+    assert!(!p["text"].as_str().unwrap().is_empty());
+}
+
+#[test]
+fn offline_without_cache_is_a_clear_error_and_writes_nothing() {
+    let scene = Scene::new();
+    let home = tempfile::tempdir().unwrap();
+    let out_dir = home.path().join("out");
+    let out = scene
+        .predict("allenai/GraspMolmo", "pour me some tea")
+        .arg("--out")
+        .arg(&out_dir)
+        .env("HF_HOME", home.path())
+        .env_remove("HF_HUB_CACHE")
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    for needle in [
+        "allenai/GraspMolmo",
+        "config.json",
+        "HF_HUB_OFFLINE",
+        "HF_HOME",
+        "HF_HUB_CACHE",
+    ] {
+        assert!(err.contains(needle), "{needle} not in: {err}");
+    }
+    assert!(!out_dir.exists());
+}
+
+#[test]
+fn bad_inputs_exit_with_code_2() {
+    let scene = Scene::new();
+    let model = fixture("molmo-tiny-pointer");
+    let model = model.to_str().unwrap();
+    // RGB and depth of different sizes.
+    let big = scene.path("big.png");
+    std::fs::write(
+        &big,
+        RgbImage::from_raw(65, 48, vec![0; 65 * 48 * 3])
+            .unwrap()
+            .encode_png()
+            .unwrap(),
+    )
+    .unwrap();
+    let out = scene
+        .predict_with(
+            model,
+            "pour me some tea",
+            &big,
+            &scene.path("depth.npy"),
+            &scene.path("grasps.npy"),
+        )
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("same size"));
+    // Depth all zero.
+    let zero = scene.path("zero.npy");
+    std::fs::write(
+        &zero,
+        encode_f64(&zero, &[48, 64], &[0.0; 48 * 64]).unwrap(),
+    )
+    .unwrap();
+    let out = scene
+        .predict_with(
+            model,
+            "pour me some tea",
+            &scene.path("rgb.png"),
+            &zero,
+            &scene.path("grasps.npy"),
+        )
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("cloud"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Grasps of the wrong shape.
+    let bad = scene.path("bad_grasps.npy");
+    std::fs::write(&bad, encode_f64(&bad, &[3, 4], &[0.0; 12]).unwrap()).unwrap();
+    let out = scene
+        .predict_with(
+            model,
+            "pour me some tea",
+            &scene.path("rgb.png"),
+            &scene.path("depth.npy"),
+            &bad,
+        )
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("[N, 4, 4]"));
+    // An empty task and a task of 10,000 characters (rejected, documented).
+    for task in ["   ".to_string(), "a".repeat(10_000)] {
+        let out = scene.predict(model, &task).output().unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("task"));
+    }
+}
+
+#[test]
+fn predict_many_encodes_once_and_equals_single_predictions() {
+    let scene = Scene::new();
+    let source = ModelSource::Dir(fixture("molmo-tiny-pointer"));
+    let opts = PredictOptions {
+        generation: graspmolmo_model::GenerationConfig {
+            max_new_tokens: 64,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let predictor = GraspPredictor::load(&source, DType::F32, &Device::Cpu, opts).unwrap();
+    let rgb = RgbImage::open(scene.path("rgb.png")).unwrap();
+    let (cloud, k, grasps) = (scene.cloud(), scene.k(), scene.grasps());
+    let frame = FrameRef {
+        rgb: &rgb,
+        cloud: &cloud,
+        intrinsics: &k,
+    };
+    let tasks = ["hold the bottle", "open the bottle"];
+    let before = predictor.runner.model.vision_encodings();
+    let both = predictor
+        .predict_many(frame, &tasks, &[&grasps, &grasps[..20]])
+        .unwrap();
+    assert_eq!(predictor.runner.model.vision_encodings() - before, 1);
+    for (task, (p, set)) in tasks
+        .iter()
+        .zip(both.iter().zip([&grasps[..], &grasps[..20]]))
+    {
+        let single = predictor.predict(frame, task, set).unwrap();
+        assert_eq!(&single, p);
+        assert!(p.chosen().is_some());
+    }
+}
+
+#[test]
+fn demo_writes_the_overlay() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = bin()
+        .arg("demo")
+        .arg("--model")
+        .arg(fixture("molmo-tiny-pointer"))
+        .arg("--out")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap())
+            .unwrap();
+    let chosen = p["outcome"]["index"].as_u64().expect("a chosen grasp") as usize;
+    let overlay = RgbImage::open(dir.path().join("overlay.png")).unwrap();
+    let scene = graspmolmo_data::sample_scene::generate();
+    assert_eq!(
+        (overlay.width, overlay.height),
+        (scene.rgb.width, scene.rgb.height)
+    );
+    // The predicted point's ring is drawn (green) and the chosen grasp's fingers (blue).
+    let px = [
+        p["point"]["pixel"][0].as_f64().unwrap(),
+        p["point"]["pixel"][1].as_f64().unwrap(),
+    ];
+    let at = |x: usize, y: usize| {
+        &overlay.data[(y * overlay.width + x) * 3..(y * overlay.width + x) * 3 + 3]
+    };
+    assert_eq!(
+        at(px[0].round() as usize + 6, px[1].round() as usize),
+        [40, 220, 60]
+    );
+    assert!(
+        overlay.data.chunks_exact(3).any(|c| c == [40, 90, 255]),
+        "chosen grasp {chosen} not drawn"
+    );
+}
+
+#[test]
+fn committed_sample_scene_is_what_the_generator_makes() {
+    let scene = graspmolmo_data::sample_scene::generate();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/sample-scene");
+    for (name, bytes) in graspmolmo_data::sample_scene::files(&scene).unwrap() {
+        let committed = std::fs::read(root.join(name)).unwrap();
+        assert!(
+            committed == bytes,
+            "assets/sample-scene/{name} differs from the generator's output"
+        );
+    }
+    // Candidates are rigid and lie on the objects: most have cloud points in their finger volume.
+    let cloud = scene.depth().to_cloud(&scene.intrinsics);
+    let index = graspmolmo_infer::matcher::CloudIndex::build(&cloud).unwrap();
+    let in_volume = scene
+        .grasps
+        .iter()
+        .filter(|g| {
+            g.check_rigid().is_ok()
+                && matches!(
+                    index.grasp_point(g, &Default::default()).source,
+                    graspmolmo_infer::matcher::PointSource::InVolume { .. }
+                )
+        })
+        .count();
+    assert!(
+        in_volume * 10 >= scene.grasps.len() * 7,
+        "only {in_volume} of {} grasps touch the scene",
+        scene.grasps.len()
+    );
+}
