@@ -247,6 +247,17 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Write a model folder with synthetic weights (default: the mid-size config) to time predict/demo on it.
+    WriteModel {
+        /// Tokenizer and preprocessor folder to copy.
+        #[arg(long)]
+        tokenizer: PathBuf,
+        /// A config.json to use instead of the built-in mid-size one.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Preprocessing throughput (images/s) of each image, on the current thread.
     Preprocess {
         #[arg(long)]
@@ -775,6 +786,14 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
                     );
                 }
             }
+        }
+        Command::Bench(BenchCommand::WriteModel { tokenizer, config, out }) => {
+            let cfg = match &config {
+                Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+                None => bench::MID_CONFIG.to_string(),
+            };
+            bench::write_synthetic_model(&cfg, &tokenizer, &out)?;
+            eprintln!("wrote a synthetic model to {}", out.display());
         }
         Command::Bench(BenchCommand::Preprocess {
             tokenizer,
