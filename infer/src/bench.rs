@@ -208,26 +208,46 @@ pub fn synthetic_scene(
 /// Writes a model folder with seeded synthetic weights for `cfg_json` (config.json,
 /// model.safetensors) plus the tokenizer and preprocessor files of `tokenizer_dir`, so that
 /// `predict` and `demo` can be timed on a model of any size.
-pub fn write_synthetic_model(cfg_json: &str, tokenizer_dir: &std::path::Path, out: &std::path::Path) -> Result<()> {
+pub fn write_synthetic_model(
+    cfg_json: &str,
+    tokenizer_dir: &std::path::Path,
+    out: &std::path::Path,
+) -> Result<()> {
     use candle_nn::var_builder::SimpleBackend;
     let cfg = Config::from_json(cfg_json)?;
-    std::fs::create_dir_all(out).map_err(|e| crate::InferError::Argument { what: "out", why: format!("cannot create {}: {e}", out.display()) })?;
+    std::fs::create_dir_all(out).map_err(|e| crate::InferError::Argument {
+        what: "out",
+        why: format!("cannot create {}: {e}", out.display()),
+    })?;
     let specs = graspmolmo_model::loading::expected_tensors(&cfg)?;
     let backend = SyntheticBackend::new(7, 0.02);
     let mut tensors = std::collections::HashMap::new();
     for s in specs {
-        let t = backend.get(s.shape.clone().into(), &s.name, candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu)?;
+        let t = backend.get(
+            s.shape.clone().into(),
+            &s.name,
+            candle_nn::Init::Const(0.0),
+            DType::F32,
+            &Device::Cpu,
+        )?;
         tensors.insert(s.name, t);
     }
     let tmp = out.join("model.safetensors.tmp");
     candle_core::safetensors::save(&tensors, &tmp)?;
-    std::fs::rename(&tmp, out.join("model.safetensors"))
-        .map_err(|e| crate::InferError::Argument { what: "out", why: format!("cannot write model.safetensors: {e}") })?;
+    std::fs::rename(&tmp, out.join("model.safetensors")).map_err(|e| {
+        crate::InferError::Argument {
+            what: "out",
+            why: format!("cannot write model.safetensors: {e}"),
+        }
+    })?;
     graspmolmo_weights::fsutil::write_atomic(&out.join("config.json"), cfg_json.as_bytes())?;
     for f in ["tokenizer.json", "preprocessor_config.json"] {
         let src = tokenizer_dir.join(f);
         if src.is_file() {
-            std::fs::copy(&src, out.join(f)).map_err(|e| crate::InferError::Argument { what: "tokenizer", why: format!("{}: {e}", src.display()) })?;
+            std::fs::copy(&src, out.join(f)).map_err(|e| crate::InferError::Argument {
+                what: "tokenizer",
+                why: format!("{}: {e}", src.display()),
+            })?;
         }
     }
     Ok(())

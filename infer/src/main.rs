@@ -787,9 +787,14 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
                 }
             }
         }
-        Command::Bench(BenchCommand::WriteModel { tokenizer, config, out }) => {
+        Command::Bench(BenchCommand::WriteModel {
+            tokenizer,
+            config,
+            out,
+        }) => {
             let cfg = match &config {
-                Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+                Some(p) => std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read {}", p.display()))?,
                 None => bench::MID_CONFIG.to_string(),
             };
             bench::write_synthetic_model(&cfg, &tokenizer, &out)?;
@@ -840,7 +845,17 @@ const SAMPLE_SCENE: [&[u8]; 4] = [
     include_bytes!("../../assets/sample-scene/grasps.npy"),
 ];
 
+/// Keeps freed memory mapped for reuse: without it, the large intermediates of every layer are
+/// returned to the OS and faulted in (zeroed) again by the next op.
+fn keep_freed_memory() {
+    /// `mi_option_purge_delay` in mimalloc's option enum; -1 disables purging.
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: setting an allocator option is thread-safe and only changes when memory is purged.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     match run(cli).context("graspmolmo failed") {

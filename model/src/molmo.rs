@@ -424,12 +424,28 @@ impl VitAttention {
         let rep = self.heads / self.kv_heads;
         let (k, v) = (repeat_kv(k, rep)?, repeat_kv(v, rep)?);
         let q = (q * (1.0 / (self.head_dim as f64).sqrt()))?;
-        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-        let out = att.matmul(&v)?.to_dtype(dtype)?.transpose(1, 2)?.reshape((
-            n,
-            lq,
-            self.heads * self.head_dim,
-        ))?;
+        // One crop at a time when the score matrix is large: the scores of a crop stay in cache.
+        let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle_core::Result<Tensor> {
+            candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?.matmul(v)
+        };
+        let out = if n > 1 && lq * lk >= 1 << 16 {
+            let parts = (0..n)
+                .map(|i| {
+                    attend(
+                        &q.narrow(0, i, 1)?,
+                        &k.narrow(0, i, 1)?,
+                        &v.narrow(0, i, 1)?,
+                    )
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Tensor::cat(&parts, 0)?
+        } else {
+            attend(&q, &k, &v)?
+        };
+        let out =
+            out.to_dtype(dtype)?
+                .transpose(1, 2)?
+                .reshape((n, lq, self.heads * self.head_dim))?;
         self.wo.forward(&out)
     }
 }
