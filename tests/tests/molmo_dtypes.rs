@@ -16,7 +16,7 @@ fn half_precision_runs_close_to_f32() {
     let reference = Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).unwrap();
     let mut cache = reference.new_cache();
     let want: Vec<f32> = reference
-        .forward(&[ids.clone()], None, &mut cache)
+        .forward(std::slice::from_ref(&ids), None, &mut cache)
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -27,7 +27,7 @@ fn half_precision_runs_close_to_f32() {
         let model = Molmo::from_dir(fixture("molmo-tiny"), dtype, &Device::Cpu).unwrap();
         let mut cache = model.new_cache();
         let got: Vec<f32> = model
-            .forward(&[ids.clone()], None, &mut cache)
+            .forward(std::slice::from_ref(&ids), None, &mut cache)
             .unwrap()
             .flatten_all()
             .unwrap()
