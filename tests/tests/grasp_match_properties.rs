@@ -1,4 +1,4 @@
-//! The k-d tree matcher against a brute-force implementation of the reference algorithm on random
+//! The indexed matcher against a brute-force implementation of the reference algorithm on random
 //! clouds and grasps, with points placed exactly on box faces and duplicated points (ties); and
 //! the matcher's typed errors.
 
@@ -114,7 +114,7 @@ fn scene() -> impl Strategy<Value = (Vec<[f64; 3]>, Vec<CameraFromGrasp>, [f64; 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(400))]
     #[test]
-    fn kd_tree_matcher_equals_brute_force((pts, grasps, px) in scene()) {
+    fn indexed_matcher_equals_brute_force((pts, grasps, px) in scene()) {
         let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();
         let cloud = PointCloud { points: pts.clone(), pixels: vec![] };
         let ours = match_grasp(&cloud, &k, &grasps, px, &MatchOptions::default());
