@@ -165,37 +165,14 @@ fn missing_model_exits_with_code_2() {
 /// predicted pixel, from a cloud file and from a depth file, and an overlay PNG.
 #[test]
 fn match_reproduces_the_reference_choices() {
-    use graspmolmo_data::npy::encode_f64;
-    let t: HashMap<String, Tensor> = candle_core::safetensors::load(
-        fixture("grasp-match/grasp_cases.safetensors"),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let f64s = |k: &str| -> Vec<f64> {
-        t[k].to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    };
+    let fx = graspmolmo_tests::grasp_match::Fixture::load();
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
-    let write = |name: &str, key: &str| {
-        let path = p(name);
-        std::fs::write(&path, encode_f64(&path, t[key].dims(), &f64s(key)).unwrap()).unwrap();
-        path
-    };
-    let cloud = write("pc.npy", "pc");
-    let grasps = write("grasps.npy", "grasps");
-    let depth = write("depth.npy", "depth");
-    let k = f64s("cam_K");
-    std::fs::write(
-        p("K.json"),
-        serde_json::json!({"K": [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]})
-            .to_string(),
-    )
-    .unwrap();
+    let cloud = fx.write_npy(dir.path(), "pc");
+    let grasps = fx.write_npy(dir.path(), "grasps");
+    let depth = fx.write_npy(dir.path(), "depth");
+    std::fs::write(p("K.json"), fx.intrinsics_json()).unwrap();
+    let f64s = |k: &str| fx.f64s(k);
     let pts = f64s("pred_points_px");
     let want = f64s("pred_grasp_idx");
     for (i, w) in want.iter().enumerate() {
@@ -228,7 +205,7 @@ fn match_reproduces_the_reference_choices() {
             );
             assert_eq!(
                 json["ranking"].as_array().unwrap().len(),
-                t["grasps"].dims()[0]
+                fx.dims("grasps")[0]
             );
         }
     }

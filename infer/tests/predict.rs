@@ -2,15 +2,15 @@
 //! is a constant GraspMolmo-style point), resolved by repo id from a hub-cache layout offline; the
 //! `NoPoint` outcome of the random tiny model; offline errors; one encoding for several tasks.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use graspmolmo_data::npy::encode_f64;
-use graspmolmo_data::{CameraFromGrasp, Intrinsics, PointCloud, RgbImage};
+use graspmolmo_data::RgbImage;
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
 use graspmolmo_infer::{FrameRef, GraspPredictor, PredictOptions};
+use graspmolmo_tests::grasp_match::Fixture;
 use graspmolmo_tests::{fixture, read_json};
 use graspmolmo_weights::hub::ModelSource;
 
@@ -42,63 +42,24 @@ fn hub_cache(model_dir: &Path) -> tempfile::TempDir {
 /// The grasp-match scene as files: rgb.png, depth.npy (metres), K.json, grasps.npy.
 struct Scene {
     dir: tempfile::TempDir,
-    t: HashMap<String, Tensor>,
+    fx: Fixture,
 }
 
 impl Scene {
     fn new() -> Self {
-        let t = candle_core::safetensors::load(
-            fixture("grasp-match/grasp_cases.safetensors"),
-            &Device::Cpu,
-        )
-        .unwrap();
         let s = Self {
             dir: tempfile::tempdir().unwrap(),
-            t,
+            fx: Fixture::load(),
         };
         for key in ["depth", "grasps"] {
-            let path = s.path(&format!("{key}.npy"));
-            std::fs::write(
-                &path,
-                encode_f64(&path, s.t[key].dims(), &s.f64s(key)).unwrap(),
-            )
-            .unwrap();
+            s.fx.write_npy(s.dir.path(), key);
         }
-        let k = s.f64s("cam_K");
-        let kj =
-            serde_json::json!({"K": [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]});
-        std::fs::write(s.path("K.json"), kj.to_string()).unwrap();
+        std::fs::write(s.path("K.json"), s.fx.intrinsics_json()).unwrap();
         std::fs::copy(fixture("grasp-match/rgb.png"), s.path("rgb.png")).unwrap();
         s
     }
     fn path(&self, n: &str) -> PathBuf {
         self.dir.path().join(n)
-    }
-    fn f64s(&self, k: &str) -> Vec<f64> {
-        self.t[k]
-            .to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    }
-    fn cloud(&self) -> PointCloud {
-        PointCloud {
-            points: self
-                .f64s("pc")
-                .chunks_exact(3)
-                .map(|c| [c[0], c[1], c[2]])
-                .collect(),
-            pixels: vec![],
-        }
-    }
-    fn k(&self) -> Intrinsics {
-        let k = self.f64s("cam_K");
-        Intrinsics::from_k([[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]).unwrap()
-    }
-    fn grasps(&self) -> Vec<CameraFromGrasp> {
-        graspmolmo_data::geometry::read_grasps(self.path("grasps.npy")).unwrap()
     }
     fn predict(&self, model: &str, task: &str) -> Command {
         self.predict_with(
@@ -208,9 +169,9 @@ fn predict_by_repo_id_from_the_hub_cache_offline() {
     );
     // The chosen index is the matcher's answer on that point, computed here independently.
     let independent = match_grasp(
-        &scene.cloud(),
-        &scene.k(),
-        &scene.grasps(),
+        &scene.fx.cloud(),
+        &scene.fx.intrinsics(),
+        &scene.fx.grasps(),
         px,
         &MatchOptions::default(),
     )
@@ -362,7 +323,7 @@ fn predict_many_encodes_once_and_equals_single_predictions() {
     };
     let predictor = GraspPredictor::load(&source, DType::F32, &Device::Cpu, opts).unwrap();
     let rgb = RgbImage::open(scene.path("rgb.png")).unwrap();
-    let (cloud, k, grasps) = (scene.cloud(), scene.k(), scene.grasps());
+    let (cloud, k, grasps) = (scene.fx.cloud(), scene.fx.intrinsics(), scene.fx.grasps());
     let frame = FrameRef {
         rgb: &rgb,
         cloud: &cloud,

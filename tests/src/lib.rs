@@ -50,3 +50,83 @@ pub fn assert_close(what: &str, actual: &[f32], expected: &[f32], tol: f32) {
         "{what}: max |diff| {abs:e} is {rel:e} of the reference max-abs (tolerance {tol:e})"
     );
 }
+
+/// The `grasp-match/` fixture (`grasp_cases.safetensors`) as the types the matcher takes.
+pub mod grasp_match {
+    use std::collections::HashMap;
+    use std::path::{Path, PathBuf};
+
+    use candle_core::{DType, Device, Tensor};
+    use graspmolmo_data::{CameraFromGrasp, Intrinsics, PointCloud};
+
+    pub struct Fixture {
+        pub tensors: HashMap<String, Tensor>,
+    }
+
+    impl Fixture {
+        pub fn load() -> Self {
+            let path = super::fixture("grasp-match/grasp_cases.safetensors");
+            let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            Self { tensors }
+        }
+
+        /// A tensor flattened to f64.
+        pub fn f64s(&self, key: &str) -> Vec<f64> {
+            self.tensors[key]
+                .to_dtype(DType::F64)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        }
+
+        pub fn dims(&self, key: &str) -> Vec<usize> {
+            self.tensors[key].dims().to_vec()
+        }
+
+        pub fn intrinsics(&self) -> Intrinsics {
+            let k = self.f64s("cam_K");
+            Intrinsics::from_k([[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]])
+                .unwrap()
+        }
+
+        /// `{"K": [[..], [..], [..]]}` as the CLI reads it.
+        pub fn intrinsics_json(&self) -> String {
+            serde_json::json!({ "K": self.intrinsics().k }).to_string()
+        }
+
+        /// The reference's `depth_to_pc` output.
+        pub fn cloud(&self) -> PointCloud {
+            PointCloud {
+                points: self
+                    .f64s("pc")
+                    .chunks_exact(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect(),
+                pixels: vec![],
+            }
+        }
+
+        pub fn grasps(&self) -> Vec<CameraFromGrasp> {
+            self.f64s("grasps")
+                .chunks_exact(16)
+                .map(|m| {
+                    CameraFromGrasp::from_matrix_unchecked(
+                        [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]),
+                    )
+                })
+                .collect()
+        }
+
+        /// Writes tensor `key` as `dir/<key>.npy` (f64) and returns the path.
+        pub fn write_npy(&self, dir: &Path, key: &str) -> PathBuf {
+            let path = dir.join(format!("{key}.npy"));
+            let bytes =
+                graspmolmo_data::npy::encode_f64(&path, &self.dims(key), &self.f64s(key)).unwrap();
+            std::fs::write(&path, bytes).unwrap();
+            path
+        }
+    }
+}

@@ -1,74 +1,19 @@
 //! The matcher reproduces GraspMolmo's `depth_to_pc`, `get_grasp_points` and `pred_grasp` on every
 //! case of `grasp-match/` (points within 1e-6, pixels within 1e-4, indices exact).
 
-use std::collections::HashMap;
-
-use candle_core::{DType, Device, Tensor};
-use graspmolmo_data::geometry::CameraFromGrasp;
-use graspmolmo_data::{parse_point, DepthImage, Intrinsics, PointCloud};
+use graspmolmo_data::{parse_point, DepthImage};
 use graspmolmo_infer::matcher::{match_grasp, CloudIndex, MatchOptions, PointSource};
-use graspmolmo_tests::{fixture, read_json};
-
-struct Case {
-    t: HashMap<String, Tensor>,
-}
-
-impl Case {
-    fn load() -> Self {
-        Self {
-            t: candle_core::safetensors::load(
-                fixture("grasp-match/grasp_cases.safetensors"),
-                &Device::Cpu,
-            )
-            .unwrap(),
-        }
-    }
-    fn f64s(&self, k: &str) -> Vec<f64> {
-        self.t[k]
-            .to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    }
-    fn dims(&self, k: &str) -> Vec<usize> {
-        self.t[k].dims().to_vec()
-    }
-    fn intrinsics(&self) -> Intrinsics {
-        let k = self.f64s("cam_K");
-        Intrinsics::from_k([[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]).unwrap()
-    }
-    fn cloud(&self) -> PointCloud {
-        PointCloud {
-            points: self
-                .f64s("pc")
-                .chunks_exact(3)
-                .map(|c| [c[0], c[1], c[2]])
-                .collect(),
-            pixels: vec![],
-        }
-    }
-    fn grasps(&self) -> Vec<CameraFromGrasp> {
-        self.f64s("grasps")
-            .chunks_exact(16)
-            .map(|m| {
-                CameraFromGrasp::from_matrix_unchecked(
-                    [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]),
-                )
-            })
-            .collect()
-    }
-}
+use graspmolmo_tests::grasp_match::Fixture;
+use graspmolmo_tests::read_json;
 
 #[test]
 fn depth_to_cloud_matches() {
-    let c = Case::load();
+    let c = Fixture::load();
     let dims = c.dims("depth");
     let depth = DepthImage {
         width: dims[1],
         height: dims[0],
-        data: c.t["depth"]
+        data: c.tensors["depth"]
             .flatten_all()
             .unwrap()
             .to_vec1::<f32>()
@@ -86,7 +31,7 @@ fn depth_to_cloud_matches() {
 
 #[test]
 fn grasp_points_and_pixels_match() {
-    let c = Case::load();
+    let c = Fixture::load();
     let index = CloudIndex::build(&c.cloud()).unwrap();
     let k = c.intrinsics();
     let want_pts = c.f64s("grasp_points");
@@ -129,7 +74,7 @@ fn grasp_points_and_pixels_match() {
 
 #[test]
 fn predicted_points_choose_the_reference_grasp() {
-    let c = Case::load();
+    let c = Fixture::load();
     let (cloud, k, grasps) = (c.cloud(), c.intrinsics(), c.grasps());
     let pts = c.f64s("pred_points_px");
     let want = c.f64s("pred_grasp_idx");
