@@ -649,7 +649,7 @@ impl VisionBackbone {
     /// Patch features with the class token dropped, all-(-1) crops zeroed and `pad_embed` added
     /// by the masks (row k of the masks goes with crop k, as the processor pairs them).
     pub fn padded_features(&self, images: &Tensor, masks: Option<&Tensor>) -> Result<Tensor> {
-        let (_, t) = self.check_images(images, masks)?;
+        self.check_images(images, masks)?;
         let np = self.cfg.patches_per_crop();
         let feats = self.vit_features(images)?.narrow(2, 1, np)?;
         let dtype = feats.dtype();
@@ -673,7 +673,6 @@ impl VisionBackbone {
                 .broadcast_add(&partial.unsqueeze(3)?.broadcast_mul(&pe.i(1)?)?)?;
             feats = (feats.to_dtype(DType::F32)? + add)?.to_dtype(dtype)?;
         }
-        let _ = t;
         Ok(feats)
     }
 
