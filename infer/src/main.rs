@@ -1201,17 +1201,8 @@ const SAMPLE_SCENE: [&[u8]; 5] = [
     include_bytes!("../../assets/sample-scene/camera_pose.json"),
 ];
 
-/// Keeps freed memory mapped for reuse: without it, the large intermediates of every layer are
-/// returned to the OS and faulted in (zeroed) again by the next op.
-fn keep_freed_memory() {
-    /// `mi_option_purge_delay` in mimalloc's option enum; -1 disables purging.
-    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-    // SAFETY: setting an allocator option is thread-safe and only changes when memory is purged.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-}
-
 fn main() -> ExitCode {
-    keep_freed_memory();
+    graspmolmo_model::keep_freed_memory();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     match run(cli).context("graspmolmo failed") {

@@ -12,6 +12,7 @@ pub mod molmo;
 pub mod point_ops;
 
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
+pub use cpu::keep_freed_memory;
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{AutogradScope, Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};

@@ -1303,6 +1303,11 @@ impl Molmo {
         Ok((self.ln_f.forward(&x)?, inputs))
     }
 
+    /// The output head's weight [vocab, hidden] (the trainer differentiates the head itself).
+    pub fn lm_head_weight(&self) -> &Tensor {
+        self.lm_head.weight()
+    }
+
     /// Output-head logits of hidden states [B, L, hidden] -> [B, L, vocab] (f32).
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         Ok(self.lm_head.forward(hidden)?.to_dtype(DType::F32)?)

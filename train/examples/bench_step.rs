@@ -1,7 +1,8 @@
 //! Training step time (forward + backward + clipping + AdamW) and tokens/s on CPU for the tiny
 //! config (`tests/fixtures/molmo-tiny`) and the mid-size config of `graspmolmo bench model`
-//! (decoder 896 x 24 layers, full ViT-L/14-336), one GraspMolmo-style example of a 640x480 image.
-//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs]
+//! (decoder 896 x 24 layers, full ViT-L/14-336), one GraspMolmo-style example of a 640x480 image
+//! (7 crops; the mid-size step needs more than 24 GiB there) or, with `small`, of a 64x48 one.
+//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs] [small]
 
 use std::time::Instant;
 
@@ -16,16 +17,21 @@ use graspmolmo_train::trainer::{train_step, FreezeSpec, TrainModel};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> anyhow::Result<()> {
-    // Purging off, as in graspmolmo-train (mi_option_purge_delay = -1).
-    // SAFETY: setting an allocator option is thread-safe.
-    unsafe { libmimalloc_sys::mi_option_set(15, -1) };
+    graspmolmo_model::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let which = args.get(1).map_or("both", String::as_str);
     let runs: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let tiny = root.join("tests/fixtures/molmo-tiny");
     let processor = Processor::from_dir(&tiny)?;
-    let image = RgbImage::open(root.join("tests/fixtures/preprocess/img_640x480.png"))?;
+    // The GraspMolmo-sized 640x480 image (7 crops) or, with `small`, a 64x48 one (2 crops).
+    let small = args.get(3).is_some_and(|s| s == "small");
+    let image_name = if small {
+        "img_64x48.png"
+    } else {
+        "img_640x480.png"
+    };
+    let image = RgbImage::open(root.join("tests/fixtures/preprocess").join(image_name))?;
     let example = Example {
         image: ImageSource::Decoded(image),
         messages: vec![Message {

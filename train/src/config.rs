@@ -69,6 +69,9 @@ pub struct SourceConfig {
     pub image_size: Option<(usize, usize)>,
     #[serde(default)]
     pub seed: Option<u64>,
+    /// synthetic-pointing: shapes per scene, `[min, max]` (default [2, 3]).
+    #[serde(default)]
+    pub shapes: Option<(usize, usize)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -156,6 +159,9 @@ pub struct RunSettings {
     /// Stop when this many examples in a row fail to load.
     #[serde(default = "skip_default")]
     pub max_consecutive_skips: usize,
+    /// `auto` (bf16 compute with f32 master weights on a GPU, f32 on the CPU), `f32` or `bf16`.
+    #[serde(default)]
+    pub precision: crate::trainer::Precision,
 }
 
 fn batch_default() -> usize {
@@ -179,6 +185,9 @@ pub struct EvalConfig {
     pub count: usize,
     pub seed: u64,
     pub image_size: (usize, usize),
+    /// Shapes per scene, `[min, max]` (default [2, 3]).
+    #[serde(default)]
+    pub shapes: Option<(usize, usize)>,
 }
 
 impl RunConfig {

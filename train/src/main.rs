@@ -14,13 +14,6 @@ use graspmolmo_train::TrainError;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn keep_freed_memory() {
-    /// `mi_option_purge_delay` in mimalloc's option enum; -1 disables purging.
-    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-    // SAFETY: setting an allocator option is thread-safe and only changes when memory is purged.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-}
-
 #[derive(Parser)]
 #[command(
     name = "graspmolmo-train",
@@ -78,7 +71,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    keep_freed_memory();
+    graspmolmo_model::keep_freed_memory();
     let cli = Cli::parse();
     let default = match cli.verbose {
         0 => "warn",

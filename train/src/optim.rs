@@ -224,11 +224,12 @@ impl Optimizer {
     }
 
     /// Clips the gradients per component (in place in the returned map) and reports the norms.
-    pub fn clip(&self, grads: &GradStore) -> Result<(BTreeMap<String, Tensor>, ClipReport)> {
+    pub fn clip(&self, mut grads: GradStore) -> Result<(BTreeMap<String, Tensor>, ClipReport)> {
         let mut sq: BTreeMap<Component, f32> = Component::ALL.iter().map(|c| (*c, 0.0)).collect();
         let mut found = BTreeMap::new();
+        // Gradients are moved out of the store, so that scaling one frees the unscaled copy.
         for p in &self.params {
-            if let Some(g) = grads.get(p.var.as_tensor()) {
+            if let Some(g) = grads.remove(p.var.as_tensor()) {
                 let g = g.to_dtype(DType::F32)?;
                 let n = g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()?;
                 *sq.entry(p.component).or_default() += n * n;

@@ -16,7 +16,7 @@ use crate::checkpoint::{self, TrainerState};
 use crate::config::{EvalConfig, RunConfig};
 use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
 use crate::optim::{Optimizer, Schedule};
-use crate::synthetic::SyntheticPointing;
+use crate::synthetic::{SyntheticPointing, DEFAULT_SHAPES};
 use crate::trainer::{train_step, StepReport, TrainModel};
 use crate::{Result, TrainError};
 
@@ -72,13 +72,17 @@ fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                 }
                 _ => {
                     let (w, h) = s.image_size.unwrap_or((96, 72));
-                    Box::new(SyntheticPointing::new(
-                        &s.name,
-                        s.seed.unwrap_or(0),
-                        s.count.unwrap_or(0),
-                        w,
-                        h,
-                    ))
+                    let (lo, hi) = s.shapes.unwrap_or(DEFAULT_SHAPES);
+                    Box::new(
+                        SyntheticPointing::new(
+                            &s.name,
+                            s.seed.unwrap_or(0),
+                            s.count.unwrap_or(0),
+                            w,
+                            h,
+                        )
+                        .with_shapes(lo, hi),
+                    )
                 }
             })
         })
@@ -115,7 +119,7 @@ impl Run {
                     })?,
             ),
         };
-        let (model, state) = match &resume_dir {
+        let (mut model, state) = match &resume_dir {
             Some(dir) => (
                 TrainModel::from_dir(dir, freeze, device)?,
                 Some(checkpoint::read_state(dir)?),
@@ -142,6 +146,7 @@ impl Run {
                 (m, None)
             }
         };
+        model.set_compute_dtype(cfg.run.precision.compute_dtype(device))?;
         let mut optimizer = Optimizer::new(model.trained.clone(), cfg.optim.groups(), schedule)?;
         let mut style_rng = SplitMix64(cfg.data.seed ^ 0x0057_171E);
         let (mut skipped, mut tokens_seen) = (0, 0.0);
@@ -329,7 +334,9 @@ impl Run {
 
     /// Share of held-out synthetic pointing examples whose greedy answer points inside the target.
     pub fn evaluate(&self, e: &EvalConfig) -> Result<f64> {
-        let set = SyntheticPointing::new("eval", e.seed, e.count, e.image_size.0, e.image_size.1);
+        let (lo, hi) = e.shapes.unwrap_or(DEFAULT_SHAPES);
+        let set = SyntheticPointing::new("eval", e.seed, e.count, e.image_size.0, e.image_size.1)
+            .with_shapes(lo, hi);
         evaluate_pointing(&self.model.model, &self.processor, &set, &self.device)
     }
 }

@@ -67,7 +67,12 @@ pub struct SyntheticPointing {
     pub len: usize,
     pub width: usize,
     pub height: usize,
+    /// Shapes per scene, drawn uniformly from this inclusive range (default 2..=3).
+    pub shapes: (usize, usize),
 }
+
+/// Default number of shapes per scene.
+pub const DEFAULT_SHAPES: (usize, usize) = (2, 3);
 
 impl SyntheticPointing {
     pub fn new(name: &str, seed: u64, len: usize, width: usize, height: usize) -> Self {
@@ -77,14 +82,23 @@ impl SyntheticPointing {
             len,
             width,
             height,
+            shapes: DEFAULT_SHAPES,
         }
     }
 
-    /// Renders example `i`: 2-3 shapes of distinct (colour, kind), not overlapping.
+    /// The same set with `min..=max` shapes per scene (1..=12; distinct colour-kind pairs).
+    pub fn with_shapes(mut self, min: usize, max: usize) -> Self {
+        let max = max.clamp(1, COLOURS.len() * SHAPES.len());
+        self.shapes = (min.clamp(1, max), max);
+        self
+    }
+
+    /// Renders example `i`: `shapes` shapes of distinct (colour, kind), not overlapping.
     pub fn scene(&self, i: usize) -> PointingScene {
         let mut rng = SplitMix64(self.seed.wrapping_mul(0x9E37_79B9).wrapping_add(i as u64));
         let (w, h) = (self.width as f64, self.height as f64);
-        let n = 2 + rng.below(2);
+        let (lo, hi) = self.shapes;
+        let n = lo + rng.below(hi - lo + 1);
         let mut shapes: Vec<Shape> = Vec::new();
         let mut tries = 0;
         while shapes.len() < n && tries < 200 {
@@ -212,5 +226,23 @@ mod tests {
         }
         let c = d.chance(20);
         assert!(c > 0.0 && c < 0.2, "chance {c}");
+    }
+
+    #[test]
+    fn the_shape_count_follows_the_configured_range() {
+        let d = SyntheticPointing::new("synthetic", 5, 100, 96, 72);
+        assert_eq!(d.shapes, DEFAULT_SHAPES);
+        let one = d.clone().with_shapes(1, 1);
+        let few = d.clone().with_shapes(1, 2);
+        let mut seen = std::collections::BTreeSet::new();
+        for i in 0..40 {
+            assert_eq!(one.scene(i).shapes.len(), 1);
+            let n = few.scene(i).shapes.len();
+            assert!((1..=2).contains(&n));
+            seen.insert(n);
+            assert!((2..=3).contains(&d.scene(i).shapes.len()));
+        }
+        assert_eq!(seen.len(), 2, "both counts occur");
+        assert_eq!(d.clone().with_shapes(0, 99).shapes, (1, 12), "clamped");
     }
 }

@@ -66,6 +66,37 @@ pub struct TrainModel {
     /// Every weight (trained ones share storage with their `Var`).
     pub weights: BTreeMap<String, Tensor>,
     pub trained: Vec<(String, Var)>,
+    /// dtype the forward and backward run in; the `Var`s (master weights) stay f32.
+    compute_dtype: DType,
+    /// Frozen weights cast to `compute_dtype` once (trained ones are cast every step).
+    frozen_compute: HashMap<String, Tensor>,
+}
+
+/// Weight name of the output head, which `example_gradients` differentiates itself.
+pub const HEAD_WEIGHT: &str = "model.transformer.ff_out.weight";
+
+/// Compute precision of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// bf16 compute on a GPU, f32 on the CPU.
+    #[default]
+    Auto,
+    /// Everything in f32.
+    F32,
+    /// Mixed precision: f32 master weights and optimizer state, bf16 forward and backward.
+    Bf16,
+}
+
+impl Precision {
+    /// The compute dtype on `device`.
+    pub fn compute_dtype(self, device: &Device) -> DType {
+        match self {
+            Precision::Auto if device.is_cpu() => DType::F32,
+            Precision::Auto | Precision::Bf16 => DType::BF16,
+            Precision::F32 => DType::F32,
+        }
+    }
 }
 
 impl std::fmt::Debug for TrainModel {
@@ -113,7 +144,52 @@ impl TrainModel {
             config_json,
             weights,
             trained,
+            compute_dtype: DType::F32,
+            frozen_compute: HashMap::new(),
         })
+    }
+
+    /// Runs forward and backward in `dtype` (bf16 for mixed precision); master weights and the
+    /// optimizer stay f32.
+    pub fn set_compute_dtype(&mut self, dtype: DType) -> Result<()> {
+        self.compute_dtype = dtype;
+        self.frozen_compute.clear();
+        if dtype != DType::F32 {
+            let trained: std::collections::HashSet<&str> =
+                self.trained.iter().map(|(n, _)| n.as_str()).collect();
+            for (name, t) in &self.weights {
+                if !trained.contains(name.as_str()) {
+                    self.frozen_compute.insert(name.clone(), t.to_dtype(dtype)?);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn compute_dtype(&self) -> DType {
+        self.compute_dtype
+    }
+
+    /// For mixed precision, the model a step runs: built over `compute_dtype` casts of the master
+    /// `Var`s, so that gradients flow back to them in f32. `None` in f32: the step runs `model`.
+    pub fn compute_model(&self) -> Result<Option<Molmo>> {
+        if self.compute_dtype == DType::F32 {
+            return Ok(None);
+        }
+        let mut map = self.frozen_compute.clone();
+        for (name, v) in &self.trained {
+            map.insert(name.clone(), v.as_tensor().to_dtype(self.compute_dtype)?);
+        }
+        let vb = candle_nn::VarBuilder::from_tensors(map, self.compute_dtype, self.model.device());
+        Ok(Some(Molmo::new(&self.config, vb)?))
+    }
+
+    /// The master tensor of the output head when it is trained.
+    pub fn trained_head(&self) -> Option<&Tensor> {
+        self.trained
+            .iter()
+            .find(|(n, _)| n == HEAD_WEIGHT)
+            .map(|(_, v)| v.as_tensor())
     }
 
     /// Loads a model directory (config.json + safetensors), validated, in f32.
@@ -135,7 +211,10 @@ impl TrainModel {
         Self::from_tensors(&config, json, tensors, freeze, device)
     }
 
-    /// A randomly initialised model of `config` (seeded; uniform +-0.02, norms near 1).
+    /// A randomly initialised model of `config`: seeded uniform weights of standard deviation
+    /// 0.02, norms near 1, and the ViT's positional and class embeddings at CLIP's
+    /// `emb_dim^-0.5` (at 0.02 the position signal is ~4% of the patch signal and a random model
+    /// barely sees where a patch is).
     pub fn random(
         config_path: &Path,
         seed: u64,
@@ -148,7 +227,10 @@ impl TrainModel {
             source,
         })?;
         use candle_nn::var_builder::SimpleBackend;
-        let backend = SyntheticBackend::new(seed, 0.02);
+        // Uniform on [-a, a] has standard deviation a / sqrt(3).
+        const STD: f64 = 0.02;
+        let backend = SyntheticBackend::new(seed, (STD * 3f64.sqrt()) as f32);
+        let clip_scale = (config.vision.image_emb_dim as f64).powf(-0.5) / STD;
         let mut tensors = HashMap::new();
         for s in graspmolmo_model::loading::expected_tensors(config)? {
             let t = backend.get(
@@ -158,6 +240,13 @@ impl TrainModel {
                 DType::F32,
                 device,
             )?;
+            let t = if s.name.ends_with("positional_embedding")
+                || s.name.ends_with("class_embedding")
+            {
+                (t * clip_scale)?
+            } else {
+                t
+            };
             tensors.insert(s.name, t);
         }
         Self::from_tensors(config, json, tensors, freeze, device)
@@ -173,17 +262,33 @@ impl TrainModel {
     }
 }
 
-/// Loss sums of one example: `ce_sum` = sum over loss tokens of w * CE, `z_sum` likewise.
-#[derive(Debug, Clone)]
-pub struct ExampleLoss {
-    pub ce_sum: Tensor,
-    pub z_sum: Tensor,
+/// One example's loss sums (`ce_sum` = sum over loss tokens of w * CE, `z_sum` likewise, both
+/// before the batch divisor) and its gradients (already scaled by the divisor).
+#[derive(Debug)]
+pub struct ExampleGradients {
+    pub grads: candle_core::backprop::GradStore,
+    pub ce_sum: f64,
+    pub z_sum: f64,
     pub n_tokens: f64,
     pub correct: usize,
 }
 
-/// Forward pass of one unpadded example and its loss sums (differentiable).
-pub fn example_loss(model: &Molmo, ex: &TrainExample, z_loss_scale: f64) -> Result<ExampleLoss> {
+/// Forward pass of one unpadded example, its loss sums and the gradients of
+/// `scale * (ce_sum + z_sum)`; the head weight's gradient goes to `head_master` (the trained
+/// head's `Var`, none when the head is frozen).
+///
+/// The output head is differentiated in closed form instead of through candle's graph: with
+/// `p = softmax(logits)` a loss row's logit gradient is `scale * w * (p * (1 + 2 z lse) - onehot)`,
+/// so the head weight gets `G^T h` and the hidden states `G W`, which is pushed through the rest
+/// of the model with the surrogate `sum(h * dh)`. Same values as the autograd of the composed
+/// loss, without the graph's zero-filled accumulators of [tokens, vocab] and [vocab, hidden].
+pub fn example_gradients(
+    model: &Molmo,
+    head_master: Option<&Tensor>,
+    ex: &TrainExample,
+    z_loss_scale: f64,
+    scale: f64,
+) -> Result<ExampleGradients> {
     let _scope = AutogradScope::enter();
     let dev = model.device();
     let positions: Vec<u32> = (0..ex.loss_mask.len())
@@ -207,15 +312,15 @@ pub fn example_loss(model: &Molmo, ex: &TrainExample, z_loss_scale: f64) -> Resu
     let (hidden, _) = model.decode_hidden(x, &mut model.new_cache(), false)?;
     let n = positions.len();
     let idx = Tensor::from_vec(positions.clone(), n, dev)?;
-    let h = hidden.i(0)?.index_select(&idx, 0)?;
-    let logits = model.logits(&h)?; // [n, vocab] f32
-    let max = logits.max_keepdim(D::Minus1)?.detach();
-    let lse = (logits
-        .broadcast_sub(&max)?
-        .exp()?
-        .sum_keepdim(D::Minus1)?
-        .log()?
-        + &max)?;
+    let h = hidden.i(0)?.index_select(&idx, 0)?; // [n, hidden], in the graph
+    let head = model.lm_head_weight();
+    let hd = h.detach().to_dtype(DType::F32)?;
+    let wd = head.detach().to_dtype(DType::F32)?;
+    let logits = hd.matmul(&wd.t()?)?; // [n, vocab]
+    let max = logits.max_keepdim(D::Minus1)?;
+    let shifted_exp = logits.broadcast_sub(&max)?.exp()?;
+    let sum_exp = shifted_exp.sum_keepdim(D::Minus1)?;
+    let lse = (sum_exp.log()? + &max)?; // [n, 1]
     let labels: Vec<u32> = positions.iter().map(|&t| ex.labels[t as usize]).collect();
     let lab = Tensor::from_vec(labels.clone(), (n, 1), dev)?;
     let target = logits.gather(&lab, D::Minus1)?;
@@ -223,14 +328,35 @@ pub fn example_loss(model: &Molmo, ex: &TrainExample, z_loss_scale: f64) -> Resu
         .iter()
         .map(|&t| ex.loss_mask[t as usize])
         .collect();
-    let w = Tensor::from_vec(w.clone(), (n, 1), dev)?;
-    let ce = (&lse - &target)?.mul(&w)?.sum_all()?;
-    let z = (lse.sqr()? * z_loss_scale)?.mul(&w)?.sum_all()?;
+    let w = Tensor::from_vec(w, (n, 1), dev)?;
+    let ce_sum = (&lse - &target)?.mul(&w)?.sum_all()?.to_scalar::<f32>()? as f64;
+    let z_sum = (lse.sqr()? * z_loss_scale)?
+        .mul(&w)?
+        .sum_all()?
+        .to_scalar::<f32>()? as f64;
     let argmax: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
     let correct = argmax.iter().zip(&labels).filter(|(a, b)| a == b).count();
-    Ok(ExampleLoss {
-        ce_sum: ce,
-        z_sum: z,
+
+    // G = scale * w * (softmax * (1 + 2 z lse) - onehot(label)).
+    let ws = (&w * scale)?;
+    let row = ((((&lse * (2.0 * z_loss_scale))? + 1.0)? * &ws)? / &sum_exp)?;
+    let g = shifted_exp.broadcast_mul(&row)?;
+    let g = g.scatter_add(&lab, &ws.neg()?, D::Minus1)?;
+    let dh = g.matmul(&wd)?.to_dtype(h.dtype())?;
+    let surrogate = (&h * &dh)?.sum_all()?;
+    let mut grads = surrogate.backward()?;
+    if let Some(master) = head_master {
+        let dw = g.t()?.matmul(&hd)?.to_dtype(master.dtype())?;
+        let dw = match grads.get(master) {
+            Some(prev) => (prev + dw)?,
+            None => dw,
+        };
+        grads.insert(master, dw);
+    }
+    Ok(ExampleGradients {
+        grads,
+        ce_sum,
+        z_sum,
         n_tokens: ex
             .loss_mask
             .iter()
@@ -284,17 +410,18 @@ pub fn batch_gradients(
     let (mut ce, mut z) = (0f64, 0f64);
     let mut correct = 0usize;
     let mut per_source: BTreeMap<usize, (f64, f64)> = BTreeMap::new();
+    let cast = model.compute_model()?;
+    let compute = cast.as_ref().unwrap_or(&model.model);
+    let head = model.trained_head();
     for ex in batch {
-        let l = example_loss(&model.model, ex, z_loss_scale)?;
-        let loss = ((&l.ce_sum + &l.z_sum)? / n_total)?;
-        let g = loss.backward()?;
-        let ce_i = l.ce_sum.to_scalar::<f32>()? as f64;
-        ce += ce_i;
-        z += l.z_sum.to_scalar::<f32>()? as f64;
+        let l = example_gradients(compute, head, ex, z_loss_scale, 1.0 / n_total)?;
+        ce += l.ce_sum;
+        z += l.z_sum;
         correct += l.correct;
         let e = per_source.entry(ex.source).or_default();
-        e.0 += ce_i;
+        e.0 += l.ce_sum;
         e.1 += l.n_tokens;
+        let g = l.grads;
         grads = Some(match grads {
             None => g,
             Some(mut acc) => {
@@ -346,7 +473,7 @@ pub fn train_step(
     z_loss_scale: f64,
 ) -> Result<StepReport> {
     let (grads, mut report) = batch_gradients(model, batch, z_loss_scale)?;
-    let (clipped, clip) = optimizer.clip(&grads)?;
+    let (clipped, clip) = optimizer.clip(grads)?;
     report.lrs = optimizer
         .next_lrs()
         .into_iter()

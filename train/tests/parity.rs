@@ -249,7 +249,7 @@ fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
         .cloned()
         .collect();
     let mut opt = Optimizer::new(params, groups, schedule).unwrap();
-    let (clipped, clip) = opt.clip(&grads).unwrap();
+    let (clipped, clip) = opt.clip(grads).unwrap();
     for c in Component::ALL {
         let want = adamw["clipping"]["pre_clip_norm"][c.name()]
             .as_f64()
@@ -282,4 +282,61 @@ fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
         weights.len() - 1,
         "every trained tensor compared (the embedding is frozen)"
     );
+}
+
+/// Mixed precision (bf16 forward and backward over f32 master weights) on the same batch: the
+/// gradients arrive in f32 on the master `Var`s and stay close to the reference's f32 ones.
+#[test]
+fn bf16_compute_gives_f32_gradients_close_to_the_reference() {
+    let meta = read_json("molmo-train/batch.json");
+    let loss_ref = read_json("molmo-train/loss.json");
+    let examples = fixture_examples(&meta);
+    let mut model =
+        TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &Device::Cpu).unwrap();
+    model.set_compute_dtype(candle_core::DType::BF16).unwrap();
+    let z_scale = loss_ref["z_loss_scale"].as_f64().unwrap();
+    let (grads, report) = batch_gradients(&model, &examples, z_scale).unwrap();
+    let want: f64 = loss_ref["total_loss"]
+        .as_str()
+        .map(|s| s.parse().unwrap())
+        .unwrap_or_else(|| loss_ref["total_loss"].as_f64().unwrap());
+    let rel = (report.total_loss as f64 - want).abs() / want;
+    assert!(rel <= 1e-2, "bf16 loss {} vs {want}", report.total_loss);
+
+    // Relative L2 error of each component's gradient.
+    let g_ref = load("molmo-train/grads.safetensors");
+    let mut err: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
+    for (name, var) in &model.trained {
+        assert_eq!(var.as_tensor().dtype(), candle_core::DType::F32, "{name}");
+        let Some(want) = g_ref.get(name) else {
+            continue;
+        };
+        let want = f32s(want);
+        // Tensors the loss does not reach (the last ViT block) get no gradient: zero.
+        let ours = match grads.get(var.as_tensor()) {
+            Some(g) => {
+                assert_eq!(g.dtype(), candle_core::DType::F32, "{name} gradient dtype");
+                f32s(g)
+            }
+            None => vec![0.0; want.len()],
+        };
+        let e = err
+            .entry(graspmolmo_train::optim::component_of(name).name())
+            .or_default();
+        let (mut d1, mut n1) = (0f64, 0f64);
+        for (a, b) in ours.iter().zip(&want) {
+            d1 += ((a - b) as f64).powi(2);
+            n1 += (*b as f64).powi(2);
+        }
+        e.0 += d1;
+        e.1 += n1;
+    }
+    // A random model's gradients are sums of many cancelling terms, so bf16's 2^-8 rounding
+    // shows up as ~15-20% relative error per component here (cosine ~0.98); a gradient that does
+    // not reach its master weight, or a wrong sign or scale, is at 100% or more.
+    assert_eq!(err.len(), 3, "all three components compared");
+    for (c, (d, n)) in err {
+        let r = (d / n).sqrt();
+        assert!(r <= 0.3, "{c}: relative L2 error of the bf16 gradients {r}");
+    }
 }
