@@ -37,6 +37,15 @@ impl TrainExample {
     pub fn n_loss_tokens(&self) -> usize {
         self.loss_mask.iter().filter(|&&w| w > 0.0).count()
     }
+
+    /// Sum of the loss weights (the example's share of the batch divisor).
+    pub fn loss_weight(&self) -> f64 {
+        self.loss_mask
+            .iter()
+            .filter(|&&v| v > 0.0)
+            .map(|&v| v as f64)
+            .sum()
+    }
 }
 
 /// The prompt text of a message, with the style prefix when `prefixed`.

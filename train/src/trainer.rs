@@ -357,12 +357,7 @@ pub fn example_gradients(
         grads,
         ce_sum,
         z_sum,
-        n_tokens: ex
-            .loss_mask
-            .iter()
-            .filter(|&&v| v > 0.0)
-            .map(|&v| v as f64)
-            .sum(),
+        n_tokens: ex.loss_weight(),
         correct,
     })
 }
@@ -389,16 +384,7 @@ pub fn batch_gradients(
     batch: &[TrainExample],
     z_loss_scale: f64,
 ) -> Result<(candle_core::backprop::GradStore, StepReport)> {
-    let n_total: f64 = batch
-        .iter()
-        .map(|e| {
-            e.loss_mask
-                .iter()
-                .filter(|&&v| v > 0.0)
-                .map(|&v| v as f64)
-                .sum::<f64>()
-        })
-        .sum();
+    let n_total: f64 = batch.iter().map(TrainExample::loss_weight).sum();
     if n_total <= 0.0 {
         return Err(TrainError::Example {
             source_name: "batch".into(),
