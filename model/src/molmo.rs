@@ -98,8 +98,15 @@ impl VisionConfig {
 }
 
 /// Fields of `vision_backbone_override`: each replaces the hard-coded CLIP value when present.
+/// Unknown fields are rejected rather than silently ignored.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VisionOverride {
+    /// Crop size in pixels (the processor's `base_image_input_size` must match).
+    pub image_default_input_size: Option<[usize; 2]>,
+    /// Positional embeddings: patches per crop + 1 (class token).
+    pub image_num_pos: Option<usize>,
+    pub image_norm_eps: Option<f64>,
     pub image_emb_dim: Option<usize>,
     pub image_num_heads: Option<usize>,
     pub image_num_key_value_heads: Option<usize>,
@@ -183,6 +190,11 @@ impl Config {
             v.image_num_layers = o.image_num_layers.unwrap_or(v.image_num_layers);
             v.image_head_dim = o.image_head_dim.unwrap_or(v.image_head_dim);
             v.image_mlp_dim = o.image_mlp_dim.unwrap_or(v.image_mlp_dim);
+            v.image_default_input_size = o
+                .image_default_input_size
+                .unwrap_or(v.image_default_input_size);
+            v.image_num_pos = o.image_num_pos.unwrap_or(v.image_num_pos);
+            v.image_norm_eps = o.image_norm_eps.unwrap_or(v.image_norm_eps);
         }
         self.vision = v;
         self.check()?;

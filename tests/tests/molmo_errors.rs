@@ -226,6 +226,34 @@ fn config_without_a_required_field_names_it() {
 }
 
 #[test]
+fn vision_overrides_set_the_crop_size_and_reject_unknown_fields() {
+    let text = std::fs::read_to_string(fixture("molmo-tiny").join("config.json")).unwrap();
+    let mut cfg: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let o = cfg["vision_backbone_override"].as_object_mut().unwrap();
+    o.insert(
+        "image_default_input_size".into(),
+        serde_json::json!([112, 112]),
+    );
+    o.insert("image_num_pos".into(), serde_json::json!(65));
+    let c = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap();
+    assert_eq!(c.vision.image_default_input_size, [112, 112]);
+    assert_eq!(c.vision.pooled_per_crop(), 16);
+    assert_eq!(
+        c.vision.image_emb_dim, 32,
+        "the other overrides still apply"
+    );
+
+    // Positions that do not match the crop's patches, and a misspelt field, are errors.
+    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(577);
+    let e = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap_err();
+    assert!(e.to_string().contains("image_num_pos"), "{e}");
+    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(65);
+    cfg["vision_backbone_override"]["image_input_size"] = serde_json::json!([112, 112]);
+    let e = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap_err();
+    assert!(e.to_string().contains("image_input_size"), "{e}");
+}
+
+#[test]
 fn bad_image_inputs_are_typed_errors() {
     let model = load(&fixture("molmo-tiny")).unwrap();
     let dev = Device::Cpu;

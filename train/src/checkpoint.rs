@@ -11,12 +11,14 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::config::ModelConfig;
 use crate::data::{SamplerState, SplitMix64};
 use crate::optim::Optimizer;
 use crate::trainer::TrainModel;
 use crate::{Result, TrainError};
 
-/// Files copied from the base model folder when present.
+/// Files copied from the base model folder when present (the processor config from
+/// `model.preprocessor` when set).
 const MODEL_FILES: [&str; 6] = [
     "config.json",
     "tokenizer.json",
@@ -66,7 +68,7 @@ static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(
 /// Writes the checkpoint of `step` under `root` atomically; returns its folder.
 pub fn save(
     root: &Path,
-    base: &Path,
+    files: &ModelConfig,
     model: &TrainModel,
     optimizer: &Optimizer,
     state: &TrainerState,
@@ -80,7 +82,10 @@ pub fn save(
     }
     std::fs::create_dir_all(&partial).map_err(io(&partial))?;
     for f in MODEL_FILES {
-        let src = base.join(f);
+        let src = match f {
+            "preprocessor_config.json" => files.preprocessor_path(),
+            _ => files.base.join(f),
+        };
         if f == "config.json" {
             // The architecture actually trained (it differs from base/ for a random init of another config).
             let dst = partial.join(f);

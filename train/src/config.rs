@@ -35,8 +35,21 @@ pub struct ModelConfig {
     /// processor always come from `base`.
     #[serde(default)]
     pub config: Option<PathBuf>,
+    /// A `preprocessor_config.json` to use instead of the base folder's (for a random init whose
+    /// ViT takes another crop size); written into every checkpoint.
+    #[serde(default)]
+    pub preprocessor: Option<PathBuf>,
     #[serde(default)]
     pub seed: u64,
+}
+
+impl ModelConfig {
+    /// The processor config file of the run: `preprocessor`, else the base folder's.
+    pub fn preprocessor_path(&self) -> PathBuf {
+        self.preprocessor
+            .clone()
+            .unwrap_or_else(|| self.base.join("preprocessor_config.json"))
+    }
 }
 
 fn default_init() -> String {
@@ -209,6 +222,9 @@ impl RunConfig {
         if let Some(c) = &mut cfg.model.config {
             fix(c);
         }
+        if let Some(c) = &mut cfg.model.preprocessor {
+            fix(c);
+        }
         fix(&mut cfg.run.out);
         for s in &mut cfg.data.sources {
             if let Some(p) = &mut s.path {
@@ -236,6 +252,11 @@ impl RunConfig {
         if let Some(c) = &self.model.config {
             if !c.is_file() {
                 return bad(format!("model.config {} does not exist", c.display()));
+            }
+        }
+        if let Some(c) = &self.model.preprocessor {
+            if !c.is_file() {
+                return bad(format!("model.preprocessor {} does not exist", c.display()));
             }
         }
         if !matches!(self.model.init.as_str(), "pretrained" | "random") {

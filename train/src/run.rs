@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use graspmolmo_data::Processor;
+use graspmolmo_data::{Processor, ProcessorConfig};
 use graspmolmo_model::{GenerationConfig, ImageInputs};
 use serde::Serialize;
 
@@ -98,7 +98,10 @@ impl Run {
         let weights: Vec<f64> = cfg.data.sources.iter().map(|s| s.weight).collect();
         let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
         let mut sampler = MixtureSampler::new(&weights, &lens, cfg.data.seed)?;
-        let processor = Processor::from_dir(&cfg.model.base)?;
+        let mut processor = Processor::from_dir(&cfg.model.base)?;
+        if let Some(pc) = &cfg.model.preprocessor {
+            processor.config = ProcessorConfig::from_file(pc)?;
+        }
         let freeze = &cfg.optim.freeze;
         let schedule = Schedule {
             warmup_steps: cfg.optim.warmup_steps,
@@ -146,6 +149,14 @@ impl Run {
                 (m, None)
             }
         };
+        let crop = model.model.config().vision.image_default_input_size;
+        if processor.config.base_image_input_size != crop {
+            return Err(TrainError::Config(format!(
+                "the processor cuts {:?} crops ({}) but the model's ViT takes {crop:?}: set model.preprocessor to a preprocessor_config.json with base_image_input_size {crop:?}",
+                processor.config.base_image_input_size,
+                cfg.model.preprocessor_path().display()
+            )));
+        }
         model.set_compute_dtype(cfg.run.precision.compute_dtype(device))?;
         let mut optimizer = Optimizer::new(model.trained.clone(), cfg.optim.groups(), schedule)?;
         let mut style_rng = SplitMix64(cfg.data.seed ^ 0x0057_171E);
@@ -226,7 +237,7 @@ impl Run {
         let root = self.cfg.run.out.join("checkpoints");
         let dir = checkpoint::save(
             &root,
-            &self.cfg.model.base,
+            &self.cfg.model,
             &self.model,
             &self.optimizer,
             &self.state(),

@@ -214,7 +214,8 @@ impl TrainModel {
     /// A randomly initialised model of `config`: seeded uniform weights of standard deviation
     /// 0.02, norms near 1, and the ViT's positional and class embeddings at CLIP's
     /// `emb_dim^-0.5` (at 0.02 the position signal is ~4% of the patch signal and a random model
-    /// barely sees where a patch is).
+    /// barely sees where a patch is), and the connector's (pooling, projector) matrices at
+    /// `fan_in^-0.5` so image tokens reach the decoder at the scale of its other inputs.
     pub fn random(
         config_path: &Path,
         seed: u64,
@@ -240,10 +241,18 @@ impl TrainModel {
                 DType::F32,
                 device,
             )?;
+            let connector_matrix = (s.name.contains(".image_pooling_2d.")
+                || s.name.contains(".image_projector."))
+                && s.name.ends_with(".weight")
+                && s.shape.len() == 2;
             let t = if s.name.ends_with("positional_embedding")
                 || s.name.ends_with("class_embedding")
             {
                 (t * clip_scale)?
+            } else if connector_matrix {
+                // Fan-in scale: with 0.02 the pooling and SwiGLU projector multiply the image
+                // features by ~1e-5 and the decoder's RMSNorm eps then zeroes image tokens.
+                (t * ((s.shape[1] as f64).powf(-0.5) / STD))?
             } else {
                 t
             };

@@ -338,3 +338,63 @@ fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_chec
         "the kept checkpoint is the last good one"
     );
 }
+
+#[test]
+fn a_small_crop_model_trains_and_its_checkpoint_carries_the_processor_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = config(
+        dir.path(),
+        "",
+        "max_steps = 1\nbatch_size = 1\ncheckpoint_every = 1",
+    );
+    let ex = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing");
+    // The tiny architecture on 112-px crops (8x8 patches, 4x4 image tokens per crop).
+    let text = std::fs::read_to_string(fixture("molmo-tiny").join("config.json")).unwrap();
+    let mut arch: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let o = arch["vision_backbone_override"].as_object_mut().unwrap();
+    o.insert(
+        "image_default_input_size".into(),
+        serde_json::json!([112, 112]),
+    );
+    o.insert("image_num_pos".into(), serde_json::json!(65));
+    let arch_path = dir.path().join("config-112.json");
+    std::fs::write(&arch_path, arch.to_string()).unwrap();
+    let mut cfg = RunConfig::from_file(&cfg_path).unwrap();
+    cfg.model.init = "random".into();
+    cfg.model.config = Some(arch_path);
+
+    // Without the matching processor config the run says what to set.
+    let Err(e) = Run::new(cfg.clone(), None, &Device::Cpu) else {
+        panic!("a 112-px ViT with the base folder's 336-px processor was accepted");
+    };
+    assert!(
+        matches!(e, TrainError::Config(_)) && e.to_string().contains("model.preprocessor"),
+        "{e}"
+    );
+
+    cfg.model.preprocessor = Some(ex.join("preprocessor-112.json"));
+    let mut run = Run::new(cfg, None, &Device::Cpu).unwrap();
+    let summary = run.train(None, false).unwrap();
+    let ckpt = summary.last_checkpoint.unwrap();
+    assert_eq!(
+        std::fs::read(ckpt.join("preprocessor_config.json")).unwrap(),
+        std::fs::read(ex.join("preprocessor-112.json")).unwrap()
+    );
+    let processor = graspmolmo_data::Processor::from_dir(&ckpt).unwrap();
+    assert_eq!(processor.config.base_image_input_size, [112, 112]);
+    let loaded = graspmolmo_model::Molmo::from_dir(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    assert_eq!(loaded.config().vision.image_default_input_size, [112, 112]);
+}
+
+#[test]
+fn the_example_pointing_config_is_valid() {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing.toml");
+    let cfg = RunConfig::from_file(&p).unwrap();
+    assert_eq!(cfg.model.init, "random");
+    let arch = graspmolmo_model::Config::from_file(cfg.model.config.as_ref().unwrap()).unwrap();
+    let pc = graspmolmo_data::ProcessorConfig::from_file(cfg.model.preprocessor_path()).unwrap();
+    assert_eq!(
+        arch.vision.image_default_input_size,
+        pc.base_image_input_size
+    );
+}
