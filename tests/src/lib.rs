@@ -24,6 +24,22 @@ pub fn read_json(rel: impl AsRef<Path>) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
+/// The tiny Molmo's `config.json` with its ViT on `px`-pixel crops (`vision_backbone_override`
+/// gets `image_default_input_size` and the matching `image_num_pos`).
+pub fn tiny_config_with_crop(px: usize) -> serde_json::Value {
+    let mut cfg = read_json("molmo-tiny/config.json");
+    let grid = px / 14;
+    let o = cfg["vision_backbone_override"]
+        .as_object_mut()
+        .expect("molmo-tiny/config.json has a vision_backbone_override object");
+    o.insert(
+        "image_default_input_size".into(),
+        serde_json::json!([px, px]),
+    );
+    o.insert("image_num_pos".into(), serde_json::json!(grid * grid + 1));
+    cfg
+}
+
 /// A safetensors file of the fixture set, loaded on the CPU (panics with the path on failure).
 pub fn load_safetensors(rel: &str) -> std::collections::HashMap<String, candle_core::Tensor> {
     candle_core::safetensors::load(fixture(rel), &candle_core::Device::Cpu)

@@ -227,14 +227,7 @@ fn config_without_a_required_field_names_it() {
 
 #[test]
 fn vision_overrides_set_the_crop_size_and_reject_unknown_fields() {
-    let text = std::fs::read_to_string(fixture("molmo-tiny").join("config.json")).unwrap();
-    let mut cfg: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let o = cfg["vision_backbone_override"].as_object_mut().unwrap();
-    o.insert(
-        "image_default_input_size".into(),
-        serde_json::json!([112, 112]),
-    );
-    o.insert("image_num_pos".into(), serde_json::json!(65));
+    let mut cfg = graspmolmo_tests::tiny_config_with_crop(112);
     let c = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap();
     assert_eq!(c.vision.image_default_input_size, [112, 112]);
     assert_eq!(c.vision.pooled_per_crop(), 16);

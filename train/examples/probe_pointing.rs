@@ -8,19 +8,14 @@
 
 use anyhow::Context;
 use candle_core::{DType, Device, IndexOp, Tensor, D};
-use graspmolmo_model::{ImageInputs, Molmo};
+use graspmolmo_model::Molmo;
 use graspmolmo_train::batch::{tokenize_with, TrainExample};
 use graspmolmo_train::data::Dataset;
 use graspmolmo_train::synthetic::SyntheticPointing;
 
 /// Image features added to the token embeddings of `ex` ([tokens, hidden]).
 fn injected(m: &Molmo, ex: &TrainExample) -> anyhow::Result<(Tensor, Tensor)> {
-    let inputs = ImageInputs::single(
-        ex.images.clone(),
-        Some(ex.image_masks.clone()),
-        &ex.image_input_idx,
-    )?;
-    let image = m.encode_image(&inputs)?;
+    let image = m.encode_image(&ex.image_inputs()?)?;
     let base = m.embed(std::slice::from_ref(&ex.input_ids))?;
     let x = m.inject(&base, &image)?;
     Ok((x, base))

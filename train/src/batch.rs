@@ -6,6 +6,7 @@
 use candle_core::{DType, Device, Tensor};
 use graspmolmo_data::prompt::training_tokens_multi;
 use graspmolmo_data::Processor;
+use graspmolmo_model::ImageInputs;
 
 use crate::data::{Example, SplitMix64};
 use crate::{Result, TrainError};
@@ -36,6 +37,15 @@ pub struct TrainExample {
 impl TrainExample {
     pub fn n_loss_tokens(&self) -> usize {
         self.loss_mask.iter().filter(|&&w| w > 0.0).count()
+    }
+
+    /// The example's crops, masks and token positions as the model's image input.
+    pub fn image_inputs(&self) -> Result<ImageInputs> {
+        Ok(ImageInputs::single(
+            self.images.clone(),
+            Some(self.image_masks.clone()),
+            &self.image_input_idx,
+        )?)
     }
 
     /// Sum of the loss weights (the example's share of the batch divisor).

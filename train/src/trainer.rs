@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{DType, Device, IndexOp, Tensor, Var, D};
-use graspmolmo_model::{AutogradScope, Config, ImageInputs, Molmo};
+use graspmolmo_model::{AutogradScope, Config, Molmo};
 use graspmolmo_weights::{Checkpoint, SyntheticBackend};
 use serde::{Deserialize, Serialize};
 
@@ -311,12 +311,7 @@ pub fn example_gradients(
             reason: "the example has no target tokens (empty target)".into(),
         });
     }
-    let inputs = ImageInputs::single(
-        ex.images.clone(),
-        Some(ex.image_masks.clone()),
-        &ex.image_input_idx,
-    )?;
-    let image = model.encode_image(&inputs)?;
+    let image = model.encode_image(&ex.image_inputs()?)?;
     let x = model.inject(&model.embed(std::slice::from_ref(&ex.input_ids))?, &image)?;
     let (hidden, _) = model.decode_hidden(x, &mut model.new_cache(), false)?;
     let n = positions.len();

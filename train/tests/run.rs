@@ -349,14 +349,7 @@ fn a_small_crop_model_trains_and_its_checkpoint_carries_the_processor_config() {
     );
     let ex = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing");
     // The tiny architecture on 112-px crops (8x8 patches, 4x4 image tokens per crop).
-    let text = std::fs::read_to_string(fixture("molmo-tiny").join("config.json")).unwrap();
-    let mut arch: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let o = arch["vision_backbone_override"].as_object_mut().unwrap();
-    o.insert(
-        "image_default_input_size".into(),
-        serde_json::json!([112, 112]),
-    );
-    o.insert("image_num_pos".into(), serde_json::json!(65));
+    let arch = graspmolmo_tests::tiny_config_with_crop(112);
     let arch_path = dir.path().join("config-112.json");
     std::fs::write(&arch_path, arch.to_string()).unwrap();
     let mut cfg = RunConfig::from_file(&cfg_path).unwrap();
