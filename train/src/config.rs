@@ -32,7 +32,7 @@ pub struct ModelConfig {
     #[serde(default = "default_init")]
     pub init: String,
     /// Architecture for `random` init (default: the base folder's config.json); the tokenizer and
-    /// processor always come from `base`.
+    /// processor come from `base` (the processor from `preprocessor` when set).
     #[serde(default)]
     pub config: Option<PathBuf>,
     /// A `preprocessor_config.json` to use instead of the base folder's (for a random init whose
