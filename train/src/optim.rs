@@ -264,6 +264,10 @@ impl Optimizer {
     }
 
     /// One AdamW step with already clipped gradients (parameters without one are skipped).
+    ///
+    /// Float32 tensors on the CPU are updated in place by three fused loops (moments, then
+    /// weights) instead of ~14 allocating tensor ops; elsewhere the same arithmetic runs as
+    /// tensor ops. Both round exactly like the tensor-op sequence.
     pub fn step(&mut self, grads: &BTreeMap<String, Tensor>) -> Result<()> {
         self.step += 1;
         let step = self.step as i32;
@@ -274,23 +278,35 @@ impl Optimizer {
             let cfg = self.groups[&p.component];
             let lr = self.schedule.lr(cfg.lr, self.step);
             let (b1, b2) = cfg.betas;
-            let m = match &p.exp_avg {
-                // lerp(m, g, 1 - b1) = m + (1 - b1) (g - m)
-                Some(m) => (m + ((g - m)? * (1.0 - b1))?)?,
-                None => (g * (1.0 - b1))?,
+            let coef = AdamCoefficients {
+                one_minus_b1: 1.0 - b1,
+                b2,
+                one_minus_b2: 1.0 - b2,
+                inv_bias2_sqrt: 1.0 / (1.0 - b2.powi(step)).sqrt(),
+                eps: cfg.eps,
+                decay: 1.0 - lr * cfg.weight_decay,
+                decays: cfg.weight_decay != 0.0,
+                step_size: lr / (1.0 - b1.powi(step)),
             };
-            let v = match &p.exp_avg_sq {
-                Some(v) => ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?,
-                None => (g.sqr()? * (1.0 - b2))?,
-            };
-            let bias1 = 1.0 - b1.powi(step);
-            let bias2_sqrt = (1.0 - b2.powi(step)).sqrt();
-            let denom = ((v.sqrt()? / bias2_sqrt)? + cfg.eps)?;
-            let mut w = p.var.as_tensor().clone();
-            if cfg.weight_decay != 0.0 {
-                w = (w * (1.0 - lr * cfg.weight_decay))?;
+            let w = p.var.as_tensor();
+            if fused::applies(w, g) {
+                let g = g.contiguous()?;
+                let m = match p.exp_avg.take() {
+                    Some(m) => m,
+                    None => g.zeros_like()?,
+                };
+                let v = match p.exp_avg_sq.take() {
+                    Some(v) => v,
+                    None => g.zeros_like()?,
+                };
+                m.inplace_op2(&g, &fused::FirstMoment(coef))?;
+                v.inplace_op2(&g, &fused::SecondMoment(coef))?;
+                w.inplace_op3(&m, &v, &fused::Update(coef))?;
+                p.exp_avg = Some(m);
+                p.exp_avg_sq = Some(v);
+                continue;
             }
-            let w = (w - ((&m / &denom)? * (lr / bias1))?)?;
+            let (w, m, v) = coef.tensor_step(w, p.exp_avg.as_ref(), p.exp_avg_sq.as_ref(), g)?;
             p.var.set(&w)?;
             p.exp_avg = Some(m);
             p.exp_avg_sq = Some(v);
@@ -299,9 +315,221 @@ impl Optimizer {
     }
 }
 
+/// The scalars of one parameter's AdamW step.
+#[derive(Debug, Clone, Copy)]
+struct AdamCoefficients {
+    one_minus_b1: f64,
+    b2: f64,
+    one_minus_b2: f64,
+    inv_bias2_sqrt: f64,
+    eps: f64,
+    decay: f64,
+    decays: bool,
+    step_size: f64,
+}
+
+impl AdamCoefficients {
+    /// The step as tensor ops (any device and dtype): new weights, first and second moments.
+    fn tensor_step(
+        &self,
+        w: &Tensor,
+        m: Option<&Tensor>,
+        v: Option<&Tensor>,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let m = match m {
+            // lerp(m, g, 1 - b1) = m + (1 - b1) (g - m)
+            Some(m) => (m + ((g - m)? * self.one_minus_b1)?)?,
+            None => (g * self.one_minus_b1)?,
+        };
+        let v = match v {
+            Some(v) => ((v * self.b2)? + (g.sqr()? * self.one_minus_b2)?)?,
+            None => (g.sqr()? * self.one_minus_b2)?,
+        };
+        // Tensor / f64 is an affine multiply by the reciprocal, as in the fused loop.
+        let denom = ((v.sqrt()? * self.inv_bias2_sqrt)? + self.eps)?;
+        let mut w = w.clone();
+        if self.decays {
+            w = (w * self.decay)?;
+        }
+        let w = (w - ((&m / &denom)? * self.step_size)?)?;
+        Ok((w, m, v))
+    }
+}
+
+/// In-place AdamW loops over contiguous f32 CPU storage. Each scalar is rounded to f32 first and
+/// each operation is rounded as candle's `affine` and binary ops round, so the results are the
+/// tensor-op path's bit for bit.
+mod fused {
+    use candle_core::{CpuStorage, DType, Device, InplaceOp2, InplaceOp3, Layout, Tensor};
+
+    use super::AdamCoefficients;
+
+    /// Whether the fused loops can update `w` with gradient `g`.
+    pub fn applies(w: &Tensor, g: &Tensor) -> bool {
+        matches!(w.device(), Device::Cpu)
+            && matches!(g.device(), Device::Cpu)
+            && w.dtype() == DType::F32
+            && g.dtype() == DType::F32
+            && w.is_contiguous()
+            && w.shape() == g.shape()
+    }
+
+    fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+        match (s, l.contiguous_offsets()) {
+            (CpuStorage::F32(d), Some((a, b))) => Ok(&d[a..b]),
+            _ => candle_core::bail!("fused AdamW needs contiguous f32 storage"),
+        }
+    }
+
+    fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
+        match (s, l.contiguous_offsets()) {
+            (CpuStorage::F32(d), Some((a, b))) => Ok(&mut d[a..b]),
+            _ => candle_core::bail!("fused AdamW needs contiguous f32 storage"),
+        }
+    }
+
+    /// `m = m + (g - m) * (1 - b1)`.
+    pub struct FirstMoment(pub AdamCoefficients);
+    impl InplaceOp2 for FirstMoment {
+        fn name(&self) -> &'static str {
+            "adamw-first-moment"
+        }
+        fn cpu_fwd(
+            &self,
+            s1: &mut CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> candle_core::Result<()> {
+            let c = self.0.one_minus_b1 as f32;
+            let (m, g) = (slice_mut(s1, l1)?, slice(s2, l2)?);
+            for (m, &g) in m.iter_mut().zip(g) {
+                *m += (g - *m) * c + 0.0;
+            }
+            Ok(())
+        }
+    }
+
+    /// `v = v * b2 + g^2 * (1 - b2)`.
+    pub struct SecondMoment(pub AdamCoefficients);
+    impl InplaceOp2 for SecondMoment {
+        fn name(&self) -> &'static str {
+            "adamw-second-moment"
+        }
+        fn cpu_fwd(
+            &self,
+            s1: &mut CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> candle_core::Result<()> {
+            let (b2, c) = (self.0.b2 as f32, self.0.one_minus_b2 as f32);
+            let (v, g) = (slice_mut(s1, l1)?, slice(s2, l2)?);
+            for (v, &g) in v.iter_mut().zip(g) {
+                *v = (*v * b2 + 0.0) + ((g * g) * c + 0.0);
+            }
+            Ok(())
+        }
+    }
+
+    /// `w = w * (1 - lr wd) - m / (sqrt(v) / sqrt(bias2) + eps) * lr / bias1`.
+    pub struct Update(pub AdamCoefficients);
+    impl InplaceOp3 for Update {
+        fn name(&self) -> &'static str {
+            "adamw-update"
+        }
+        fn cpu_fwd(
+            &self,
+            s1: &mut CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+            s3: &CpuStorage,
+            l3: &Layout,
+        ) -> candle_core::Result<()> {
+            let k = self.0;
+            let (inv_b2, eps) = (k.inv_bias2_sqrt as f32, k.eps as f32);
+            let (decay, step) = (k.decay as f32, k.step_size as f32);
+            let (w, m, v) = (slice_mut(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+            for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
+                let denom = (v.sqrt() * inv_b2 + 0.0) * 1.0 + eps;
+                let base = if k.decays { *w * decay + 0.0 } else { *w };
+                *w = base - ((m / denom) * step + 0.0);
+            }
+            Ok(())
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_fused_cpu_step_equals_the_tensor_ops_bit_for_bit() {
+        let dev = candle_core::Device::Cpu;
+        let randn = |seed: u64| {
+            let mut rng = crate::data::SplitMix64(seed);
+            let v: Vec<f32> = (0..257)
+                .map(|_| (rng.next_f64() as f32 - 0.5) * 0.1)
+                .collect();
+            Tensor::from_vec(v, 257, &dev).unwrap()
+        };
+        for wd in [0.0, 0.1] {
+            let w0 = randn(1);
+            let fused_w = Var::from_tensor(&w0).unwrap();
+            let (mut tw, mut tm, mut tv) = (w0.clone(), None::<Tensor>, None::<Tensor>);
+            let (mut fm, mut fv) = (None::<Tensor>, None::<Tensor>);
+            for step in 1..=3 {
+                let g = randn(10 + step as u64);
+                let coef = AdamCoefficients {
+                    one_minus_b1: 0.1,
+                    b2: 0.95,
+                    one_minus_b2: 1.0 - 0.95,
+                    inv_bias2_sqrt: 1.0 / (1.0 - 0.95f64.powi(step)).sqrt(),
+                    eps: 1e-6,
+                    decay: 1.0 - 1e-3 * wd,
+                    decays: wd != 0.0,
+                    step_size: 1e-3 / (1.0 - 0.9f64.powi(step)),
+                };
+                let (w, m, v) = coef.tensor_step(&tw, tm.as_ref(), tv.as_ref(), &g).unwrap();
+                (tw, tm, tv) = (w, Some(m), Some(v));
+                assert!(fused::applies(fused_w.as_tensor(), &g));
+                let m = fm.take().unwrap_or_else(|| g.zeros_like().unwrap());
+                let v = fv.take().unwrap_or_else(|| g.zeros_like().unwrap());
+                m.inplace_op2(&g, &fused::FirstMoment(coef)).unwrap();
+                v.inplace_op2(&g, &fused::SecondMoment(coef)).unwrap();
+                fused_w
+                    .as_tensor()
+                    .inplace_op3(&m, &v, &fused::Update(coef))
+                    .unwrap();
+                (fm, fv) = (Some(m), Some(v));
+                let bits = |t: &Tensor| -> Vec<u32> {
+                    t.to_vec1::<f32>()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.to_bits())
+                        .collect()
+                };
+                assert_eq!(
+                    bits(fused_w.as_tensor()),
+                    bits(&tw),
+                    "weights, step {step}, wd {wd}"
+                );
+                assert_eq!(
+                    bits(fm.as_ref().unwrap()),
+                    bits(tm.as_ref().unwrap()),
+                    "m, step {step}"
+                );
+                assert_eq!(
+                    bits(fv.as_ref().unwrap()),
+                    bits(tv.as_ref().unwrap()),
+                    "v, step {step}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn schedule_warms_up_then_decays_to_alpha_f() {
