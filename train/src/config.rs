@@ -85,6 +85,10 @@ pub struct SourceConfig {
     /// synthetic-pointing: shapes per scene, `[min, max]` (default [2, 3]).
     #[serde(default)]
     pub shapes: Option<(usize, usize)>,
+    /// synthetic-pointing: shape radius range as a fraction of the image's short side,
+    /// `[min, max]` (default [0.10, 0.18]).
+    #[serde(default)]
+    pub shape_radius: Option<(f64, f64)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -201,6 +205,9 @@ pub struct EvalConfig {
     /// Shapes per scene, `[min, max]` (default [2, 3]).
     #[serde(default)]
     pub shapes: Option<(usize, usize)>,
+    /// Shape radius range as a fraction of the image's short side (default [0.10, 0.18]).
+    #[serde(default)]
+    pub shape_radius: Option<(f64, f64)>,
 }
 
 impl RunConfig {

@@ -16,7 +16,7 @@ use crate::checkpoint::{self, TrainerState};
 use crate::config::{EvalConfig, RunConfig};
 use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
 use crate::optim::{Optimizer, Schedule};
-use crate::synthetic::{SyntheticPointing, DEFAULT_SHAPES};
+use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::trainer::{train_step, StepReport, TrainModel};
 use crate::{Result, TrainError};
 
@@ -73,6 +73,7 @@ fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                 _ => {
                     let (w, h) = s.image_size.unwrap_or((96, 72));
                     let (lo, hi) = s.shapes.unwrap_or(DEFAULT_SHAPES);
+                    let (rmin, rmax) = s.shape_radius.unwrap_or(DEFAULT_RADIUS);
                     Box::new(
                         SyntheticPointing::new(
                             &s.name,
@@ -81,7 +82,8 @@ fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                             w,
                             h,
                         )
-                        .with_shapes(lo, hi),
+                        .with_shapes(lo, hi)
+                        .with_radius(rmin, rmax),
                     )
                 }
             })
@@ -346,8 +348,10 @@ impl Run {
     /// Share of held-out synthetic pointing examples whose greedy answer points inside the target.
     pub fn evaluate(&self, e: &EvalConfig) -> Result<f64> {
         let (lo, hi) = e.shapes.unwrap_or(DEFAULT_SHAPES);
+        let (rmin, rmax) = e.shape_radius.unwrap_or(DEFAULT_RADIUS);
         let set = SyntheticPointing::new("eval", e.seed, e.count, e.image_size.0, e.image_size.1)
-            .with_shapes(lo, hi);
+            .with_shapes(lo, hi)
+            .with_radius(rmin, rmax);
         evaluate_pointing(&self.model.model, &self.processor, &set, &self.device)
     }
 }

@@ -69,10 +69,14 @@ pub struct SyntheticPointing {
     pub height: usize,
     /// Shapes per scene, drawn uniformly from this inclusive range (default 2..=3).
     pub shapes: (usize, usize),
+    /// Shape radius range as a fraction of the image's short side (default 0.10..0.18).
+    pub radius: (f64, f64),
 }
 
 /// Default number of shapes per scene.
 pub const DEFAULT_SHAPES: (usize, usize) = (2, 3);
+/// Default shape radius range, as a fraction of the image's short side.
+pub const DEFAULT_RADIUS: (f64, f64) = (0.10, 0.18);
 
 impl SyntheticPointing {
     pub fn new(name: &str, seed: u64, len: usize, width: usize, height: usize) -> Self {
@@ -83,6 +87,7 @@ impl SyntheticPointing {
             width,
             height,
             shapes: DEFAULT_SHAPES,
+            radius: DEFAULT_RADIUS,
         }
     }
 
@@ -90,6 +95,14 @@ impl SyntheticPointing {
     pub fn with_shapes(mut self, min: usize, max: usize) -> Self {
         let max = max.clamp(1, COLOURS.len() * SHAPES.len());
         self.shapes = (min.clamp(1, max), max);
+        self
+    }
+
+    /// The same set with shape radii drawn from `min..max` times the short side (clamped to
+    /// 0.02..0.45 so a shape fits).
+    pub fn with_radius(mut self, min: f64, max: f64) -> Self {
+        let lo = min.clamp(0.02, 0.45);
+        self.radius = (lo, max.clamp(lo, 0.45));
         self
     }
 
@@ -103,7 +116,8 @@ impl SyntheticPointing {
         let mut tries = 0;
         while shapes.len() < n && tries < 200 {
             tries += 1;
-            let r = (0.10 + 0.08 * rng.next_f64()) * w.min(h);
+            let (lo, hi) = self.radius;
+            let r = (lo + (hi - lo) * rng.next_f64()) * w.min(h);
             let s = Shape {
                 kind: rng.below(SHAPES.len()),
                 colour: rng.below(COLOURS.len()),
@@ -244,5 +258,25 @@ mod tests {
         }
         assert_eq!(seen.len(), 2, "both counts occur");
         assert_eq!(d.clone().with_shapes(0, 99).shapes, (1, 12), "clamped");
+    }
+
+    #[test]
+    fn shape_radii_follow_the_configured_range() {
+        let d = SyntheticPointing::new("synthetic", 5, 100, 96, 72);
+        assert_eq!(d.radius, DEFAULT_RADIUS);
+        let big = d.clone().with_shapes(1, 1).with_radius(0.25, 0.3);
+        for i in 0..30 {
+            for s in d.scene(i).shapes {
+                assert!((0.10 * 72.0..=0.18 * 72.0).contains(&s.r), "{}", s.r);
+            }
+            let s = big.scene(i).shapes[0];
+            assert!((0.25 * 72.0..=0.3 * 72.0).contains(&s.r), "{}", s.r);
+            assert!(s.cx >= s.r && s.cx <= 96.0 - s.r && s.cy >= s.r && s.cy <= 72.0 - s.r);
+        }
+        assert_eq!(
+            d.clone().with_radius(0.0, 9.0).radius,
+            (0.02, 0.45),
+            "clamped"
+        );
     }
 }

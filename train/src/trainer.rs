@@ -212,10 +212,7 @@ impl TrainModel {
     }
 
     /// A randomly initialised model of `config`: seeded uniform weights of standard deviation
-    /// 0.02, norms near 1, and the ViT's positional and class embeddings at CLIP's
-    /// `emb_dim^-0.5` (at 0.02 the position signal is ~4% of the patch signal and a random model
-    /// barely sees where a patch is), and the connector's (pooling, projector) matrices at
-    /// `fan_in^-0.5` so image tokens reach the decoder at the scale of its other inputs.
+    /// 0.02, norms near 1, and the ViT and connector at the scales of [`random_init_std`].
     pub fn random(
         config_path: &Path,
         seed: u64,
@@ -231,7 +228,6 @@ impl TrainModel {
         // Uniform on [-a, a] has standard deviation a / sqrt(3).
         const STD: f64 = 0.02;
         let backend = SyntheticBackend::new(seed, (STD * 3f64.sqrt()) as f32);
-        let clip_scale = (config.vision.image_emb_dim as f64).powf(-0.5) / STD;
         let mut tensors = HashMap::new();
         for s in graspmolmo_model::loading::expected_tensors(config)? {
             let t = backend.get(
@@ -241,20 +237,9 @@ impl TrainModel {
                 DType::F32,
                 device,
             )?;
-            let connector_matrix = (s.name.contains(".image_pooling_2d.")
-                || s.name.contains(".image_projector."))
-                && s.name.ends_with(".weight")
-                && s.shape.len() == 2;
-            let t = if s.name.ends_with("positional_embedding")
-                || s.name.ends_with("class_embedding")
-            {
-                (t * clip_scale)?
-            } else if connector_matrix {
-                // Fan-in scale: with 0.02 the pooling and SwiGLU projector multiply the image
-                // features by ~1e-5 and the decoder's RMSNorm eps then zeroes image tokens.
-                (t * ((s.shape[1] as f64).powf(-0.5) / STD))?
-            } else {
-                t
+            let t = match random_init_std(config, &s.name, &s.shape) {
+                Some(std) => (t * (std / STD))?,
+                None => t,
             };
             tensors.insert(s.name, t);
         }
@@ -280,6 +265,44 @@ pub struct ExampleGradients {
     pub z_sum: f64,
     pub n_tokens: f64,
     pub correct: usize,
+}
+
+/// The standard deviation `TrainModel::random` gives a tensor instead of 0.02, if any.
+///
+/// - ViT positional and class embeddings: CLIP's `emb_dim^-0.5` (at 0.02 the position signal
+///   is ~4% of the patch signal and a random model barely sees where a patch is).
+/// - ViT block matrices: GPT-2/CLIP scaled init (`width^-0.5` for q/k/v, `(2 width)^-0.5` for
+///   the MLP input, `width^-0.5 (2 layers)^-0.5` for the two residual outputs). At 0.02 a
+///   32-wide block is near the identity, so random features are linear in the pixels, the
+///   position embedding cancels between a shape's token and a background token, and the
+///   decoder gets no first-order signal about where a shape is.
+/// - Connector (pooling, projector) matrices: `fan_in^-0.5`; at 0.02 the pooling and the SwiGLU
+///   projector multiply image features by ~1e-5 and the decoder's RMSNorm eps zeroes them.
+fn random_init_std(config: &Config, name: &str, shape: &[usize]) -> Option<f64> {
+    if name.ends_with("positional_embedding") || name.ends_with("class_embedding") {
+        return Some((config.vision.image_emb_dim as f64).powf(-0.5));
+    }
+    if !(name.ends_with(".weight") && shape.len() == 2) {
+        return None;
+    }
+    if name.contains(".image_pooling_2d.") || name.contains(".image_projector.") {
+        return Some((shape[1] as f64).powf(-0.5));
+    }
+    if name.contains(".image_vit.transformer.resblocks.") {
+        let width = config.vision.image_emb_dim as f64;
+        let residual_out =
+            width.powf(-0.5) * (2.0 * config.vision.image_num_layers as f64).powf(-0.5);
+        return Some(
+            if name.contains(".attention.wo.") || name.contains(".feed_forward.w2.") {
+                residual_out
+            } else if name.contains(".feed_forward.w1.") {
+                (2.0 * width).powf(-0.5)
+            } else {
+                width.powf(-0.5)
+            },
+        );
+    }
+    None
 }
 
 /// Forward pass of one unpadded example, its loss sums and the gradients of
@@ -473,4 +496,57 @@ pub fn train_step(
     report.step = optimizer.step;
     report.clip = clip;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn std_of(t: &Tensor) -> f64 {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+        (v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn a_random_model_has_scaled_vit_and_connector_weights() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing/config-112.json");
+        let m = TrainModel::random(&cfg, 3, &FreezeSpec::default(), &Device::Cpu).unwrap();
+        let w = m.current_weights();
+        let vb = "model.vision_backbone";
+        let block = format!("{vb}.image_vit.transformer.resblocks.4");
+        // 32-wide ViT with 10 layers; pooling input 64 (two ViT layers), projector hidden 256.
+        let (width, layers) = (32f64, 10f64);
+        for (name, want) in [
+            (format!("{block}.attention.wq.weight"), width.powf(-0.5)),
+            (
+                format!("{block}.attention.wo.weight"),
+                (width * 2.0 * layers).powf(-0.5),
+            ),
+            (
+                format!("{block}.feed_forward.w1.weight"),
+                (2.0 * width).powf(-0.5),
+            ),
+            (
+                format!("{block}.feed_forward.w2.weight"),
+                (width * 2.0 * layers).powf(-0.5),
+            ),
+            (
+                format!("{vb}.image_vit.positional_embedding"),
+                width.powf(-0.5),
+            ),
+            (format!("{vb}.image_pooling_2d.wq.weight"), 64f64.powf(-0.5)),
+            (format!("{vb}.image_projector.w2.weight"), 256f64.powf(-0.5)),
+            ("model.transformer.blocks.0.att_proj.weight".into(), 0.02),
+        ] {
+            let Some(t) = w.get(&name) else {
+                panic!("no tensor {name}");
+            };
+            let got = std_of(t);
+            assert!(
+                (got / want - 1.0).abs() < 0.15,
+                "{name}: std {got}, want {want}"
+            );
+        }
+    }
 }

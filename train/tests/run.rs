@@ -306,6 +306,7 @@ fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_chec
         image_size: None,
         seed: None,
         shapes: None,
+        shape_radius: None,
     };
     let mut run = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
     let s = run.train(Some(2), false).unwrap();
