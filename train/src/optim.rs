@@ -182,6 +182,9 @@ pub struct Optimizer {
     pub schedule: Schedule,
     /// Optimizer steps taken so far.
     pub step: u64,
+    /// Use the fused in-place loops where they apply (default; off only to benchmark the
+    /// tensor-op path, which gives the same bits).
+    pub fused_cpu: bool,
 }
 
 impl Optimizer {
@@ -212,6 +215,7 @@ impl Optimizer {
             groups,
             schedule,
             step: 0,
+            fused_cpu: true,
         })
     }
 
@@ -289,7 +293,7 @@ impl Optimizer {
                 step_size: lr / (1.0 - b1.powi(step)),
             };
             let w = p.var.as_tensor();
-            if fused::applies(w, g) {
+            if self.fused_cpu && fused::applies(w, g) {
                 let g = g.contiguous()?;
                 let m = match p.exp_avg.take() {
                     Some(m) => m,
@@ -529,6 +533,38 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_optimizer_gives_the_same_bits_with_and_without_the_fused_path() {
+        let dev = candle_core::Device::Cpu;
+        let name = "model.transformer.blocks.0.att_proj.weight".to_string();
+        let w0 = Tensor::arange(0f32, 300., &dev)
+            .unwrap()
+            .affine(1e-3, -0.1)
+            .unwrap();
+        let run = |fused: bool| -> Vec<u32> {
+            let w = Var::from_tensor(&w0).unwrap();
+            let mut cfg = GroupConfig::recipe(1e-3);
+            cfg.weight_decay = 0.1;
+            let groups = Component::ALL.into_iter().map(|c| (c, cfg)).collect();
+            let schedule = Schedule {
+                warmup_steps: 2,
+                warmup_min_lr: 0.0,
+                alpha_f: 0.1,
+                max_steps: 4,
+            };
+            let mut opt =
+                Optimizer::new(vec![(name.clone(), w.clone())], groups, schedule).unwrap();
+            opt.fused_cpu = fused;
+            for k in 0..4 {
+                let g = (w0.sin().unwrap() * (0.01 * (k + 1) as f64)).unwrap();
+                opt.step(&[(name.clone(), g)].into()).unwrap();
+            }
+            let v: Vec<f32> = w.as_tensor().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(run(true), run(false));
     }
 
     #[test]
