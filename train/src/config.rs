@@ -210,6 +210,18 @@ pub struct EvalConfig {
     pub shape_radius: Option<(f64, f64)>,
 }
 
+/// A `shape_radius` range must satisfy 0.02 <= min <= max <= 0.45 (a shape fits the image).
+fn check_radius(r: Option<(f64, f64)>, what: &str) -> Result<()> {
+    match r {
+        Some((lo, hi)) if !(0.02..=0.45).contains(&lo) || !(lo..=0.45).contains(&hi) => {
+            Err(TrainError::Config(format!(
+                "{what}: shape_radius [{lo}, {hi}] must satisfy 0.02 <= min <= max <= 0.45"
+            )))
+        }
+        _ => Ok(()),
+    }
+}
+
 impl RunConfig {
     /// Parses TOML; relative paths are taken relative to the config file's folder.
     pub fn from_file(path: &Path) -> Result<Self> {
@@ -292,6 +304,7 @@ impl RunConfig {
                     if s.count.unwrap_or(0) == 0 {
                         return bad(format!("data source {:?}: count must be > 0", s.name));
                     }
+                    check_radius(s.shape_radius, &format!("data source {:?}", s.name))?;
                 }
                 k => {
                     return bad(format!(
@@ -308,6 +321,9 @@ impl RunConfig {
         }
         if self.run.keep_last == 0 {
             return bad("run.keep_last must be >= 1".into());
+        }
+        if let Some(e) = &self.eval {
+            check_radius(e.shape_radius, "eval")?;
         }
         Ok(())
     }

@@ -303,8 +303,8 @@ impl Optimizer {
                     Some(v) => v,
                     None => g.zeros_like()?,
                 };
-                m.inplace_op2(&g, &fused::FirstMoment(coef))?;
-                v.inplace_op2(&g, &fused::SecondMoment(coef))?;
+                m.inplace_op2(&g, &fused::first_moment(coef))?;
+                v.inplace_op2(&g, &fused::second_moment(coef))?;
                 w.inplace_op3(&m, &v, &fused::Update(coef))?;
                 p.exp_avg = Some(m);
                 p.exp_avg_sq = Some(v);
@@ -393,11 +393,12 @@ mod fused {
         }
     }
 
-    /// `m = m + (g - m) * (1 - b1)`.
-    pub struct FirstMoment(pub AdamCoefficients);
-    impl InplaceOp2 for FirstMoment {
+    /// An in-place update `d = f(d, g)` of a moment buffer `d` by the gradient `g`.
+    pub struct Moment<F: Fn(f32, f32) -> f32>(&'static str, F);
+
+    impl<F: Fn(f32, f32) -> f32> InplaceOp2 for Moment<F> {
         fn name(&self) -> &'static str {
-            "adamw-first-moment"
+            self.0
         }
         fn cpu_fwd(
             &self,
@@ -406,35 +407,26 @@ mod fused {
             s2: &CpuStorage,
             l2: &Layout,
         ) -> candle_core::Result<()> {
-            let c = self.0.one_minus_b1 as f32;
-            let (m, g) = (slice_mut(s1, l1)?, slice(s2, l2)?);
-            for (m, &g) in m.iter_mut().zip(g) {
-                *m += (g - *m) * c + 0.0;
+            let (d, g) = (slice_mut(s1, l1)?, slice(s2, l2)?);
+            for (d, &g) in d.iter_mut().zip(g) {
+                *d = (self.1)(*d, g);
             }
             Ok(())
         }
     }
 
+    /// `m = m + (g - m) * (1 - b1)`.
+    pub fn first_moment(k: AdamCoefficients) -> Moment<impl Fn(f32, f32) -> f32> {
+        let c = k.one_minus_b1 as f32;
+        Moment("adamw-first-moment", move |m, g| m + ((g - m) * c + 0.0))
+    }
+
     /// `v = v * b2 + g^2 * (1 - b2)`.
-    pub struct SecondMoment(pub AdamCoefficients);
-    impl InplaceOp2 for SecondMoment {
-        fn name(&self) -> &'static str {
-            "adamw-second-moment"
-        }
-        fn cpu_fwd(
-            &self,
-            s1: &mut CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> candle_core::Result<()> {
-            let (b2, c) = (self.0.b2 as f32, self.0.one_minus_b2 as f32);
-            let (v, g) = (slice_mut(s1, l1)?, slice(s2, l2)?);
-            for (v, &g) in v.iter_mut().zip(g) {
-                *v = (*v * b2 + 0.0) + ((g * g) * c + 0.0);
-            }
-            Ok(())
-        }
+    pub fn second_moment(k: AdamCoefficients) -> Moment<impl Fn(f32, f32) -> f32> {
+        let (b2, c) = (k.b2 as f32, k.one_minus_b2 as f32);
+        Moment("adamw-second-moment", move |v, g| {
+            (v * b2 + 0.0) + ((g * g) * c + 0.0)
+        })
     }
 
     /// `w = w * (1 - lr wd) - m / (sqrt(v) / sqrt(bias2) + eps) * lr / bias1`.
@@ -502,8 +494,8 @@ mod tests {
                 assert!(fused::applies(fused_w.as_tensor(), &g));
                 let m = fm.take().unwrap_or_else(|| g.zeros_like().unwrap());
                 let v = fv.take().unwrap_or_else(|| g.zeros_like().unwrap());
-                m.inplace_op2(&g, &fused::FirstMoment(coef)).unwrap();
-                v.inplace_op2(&g, &fused::SecondMoment(coef)).unwrap();
+                m.inplace_op2(&g, &fused::first_moment(coef)).unwrap();
+                v.inplace_op2(&g, &fused::second_moment(coef)).unwrap();
                 fused_w
                     .as_tensor()
                     .inplace_op3(&m, &v, &fused::Update(coef))

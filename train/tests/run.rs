@@ -239,6 +239,15 @@ fn bad_configs_and_examples_are_typed_errors() {
         e.to_string().contains("prism") && e.to_string().contains("does not exist"),
         "{e}"
     );
+    let radius = write(
+        "radius.toml",
+        &text.replace("seed = 2 }", "seed = 2, shape_radius = [0.3, 0.2] }"),
+    );
+    let e = RunConfig::from_file(&radius).unwrap_err();
+    assert!(
+        e.to_string().contains("shapes-b") && e.to_string().contains("shape_radius"),
+        "{e}"
+    );
     // The CLI exits 2 on a bad config.
     let out = bin().arg("--config").arg(&unknown).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
