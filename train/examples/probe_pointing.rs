@@ -1,17 +1,24 @@
 //! Does a pointing checkpoint use its image? On held-out synthetic pointing scenes, prints the
-//! mean cross-entropy of the coordinate digits with each scene's own image and with the next
-//! scene's image (same text), the CE of the other target tokens, and the scale of the injected
-//! image features against the token embeddings. A model that ignores the image has equal digit
-//! CE both ways (about ln 10 = 2.30 per digit).
+//! cross-entropy of each coordinate digit (x and y: tens, units, tenths) with each scene's own
+//! image and with the next scene's image (same text), the CE of the other target tokens, the
+//! scale of the injected image features against the token embeddings, and how much the final
+//! hidden state at the first x digit varies between scenes. A model that ignores the image has
+//! equal digit CE both ways; one that has learned to suppress it also has a hidden state that
+//! hardly varies (its standard deviation a small fraction of its mean's norm).
 //!
 //!   cargo run --release -p graspmolmo-train --example probe_pointing -- CHECKPOINT [scenes] [WxH]
+//!       [--shapes MIN-MAX] [--background R,G,B] [--only "red circle"] [--eval N]
+//!
+//! `--only` keeps the scenes that ask for that shape (as `same_prompt` trains); `--eval N` also
+//! prints the greedy answers' held-out point accuracy on N such scenes and the chance level.
 
 use anyhow::Context;
 use candle_core::{DType, Device, IndexOp, Tensor, D};
 use graspmolmo_model::Molmo;
 use graspmolmo_train::batch::{tokenize_with, TrainExample};
 use graspmolmo_train::data::Dataset;
-use graspmolmo_train::synthetic::SyntheticPointing;
+use graspmolmo_train::run::evaluate_pointing_scenes;
+use graspmolmo_train::synthetic::{SyntheticPointing, DEFAULT_SHAPES};
 
 /// Image features added to the token embeddings of `ex` ([tokens, hidden]).
 fn injected(m: &Molmo, ex: &TrainExample) -> anyhow::Result<(Tensor, Tensor)> {
@@ -21,31 +28,46 @@ fn injected(m: &Molmo, ex: &TrainExample) -> anyhow::Result<(Tensor, Tensor)> {
     Ok((x, base))
 }
 
-/// Mean CE of the digit target tokens and of the other target tokens.
+/// What one scene's forward pass says about its target.
+struct TargetCe {
+    /// CE of the first six digit tokens (x tens, units, tenths, then y).
+    digits: Vec<f64>,
+    /// Mean CE of the other target tokens.
+    other: f64,
+    /// Final hidden state at the position that predicts the first digit.
+    first_digit_hidden: Vec<f32>,
+}
+
 fn target_ce(
     m: &Molmo,
     ex: &TrainExample,
     tok: &graspmolmo_data::MolmoTokenizer,
-) -> anyhow::Result<(f64, f64)> {
+) -> anyhow::Result<TargetCe> {
     let (x, _) = injected(m, ex)?;
     let (h, _) = m.decode_hidden(x, &mut m.new_cache(), false)?;
     let logp = candle_nn::ops::log_softmax(&m.logits(&h)?.i(0)?.to_dtype(DType::F32)?, D::Minus1)?;
-    let (mut digit, mut nd, mut other, mut no) = (0.0, 0.0, 0.0, 0.0);
+    let (mut digits, mut other, mut no) = (vec![], 0.0, 0.0);
+    let mut first = None;
     for (t, (&label, &w)) in ex.labels.iter().zip(&ex.loss_mask).enumerate() {
         if w <= 0.0 {
             continue;
         }
         let ce = -(logp.i((t, label as usize))?.to_scalar::<f32>()? as f64);
         let text = tok.decode(&[label], false)?;
-        if !text.is_empty() && text.chars().all(|c| c.is_ascii_digit()) {
-            digit += ce;
-            nd += 1.0;
+        if !text.is_empty() && text.chars().all(|c| c.is_ascii_digit()) && digits.len() < 6 {
+            first.get_or_insert(t);
+            digits.push(ce);
         } else {
             other += ce;
             no += 1.0;
         }
     }
-    Ok((digit / f64::max(nd, 1.0), other / f64::max(no, 1.0)))
+    let t = first.context("the target has no digits")?;
+    Ok(TargetCe {
+        digits,
+        other: other / f64::max(no, 1.0),
+        first_digit_hidden: h.i((0, t))?.to_dtype(DType::F32)?.to_vec1()?,
+    })
 }
 
 fn norm(t: &Tensor) -> anyhow::Result<f64> {
@@ -53,12 +75,40 @@ fn norm(t: &Tensor) -> anyhow::Result<f64> {
 }
 
 fn main() -> anyhow::Result<()> {
+    let usage =
+        "usage: probe_pointing CHECKPOINT [scenes] [WxH] [--shapes MIN-MAX] [--background R,G,B] [--only NAME] [--eval N]";
+    let mut positional = vec![];
+    let (mut shapes, mut background) = (DEFAULT_SHAPES, None);
+    let (mut only, mut eval) = (None::<String>, 0usize);
     let mut args = std::env::args().skip(1);
-    let dir = args
-        .next()
-        .context("usage: probe_pointing CHECKPOINT [scenes] [WxH]")?;
-    let n: usize = args.next().map_or(Ok(30), |s| s.parse())?;
-    let (w, h) = match args.next() {
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--shapes" => {
+                let v = args.next().context(usage)?;
+                let (a, b) = v.split_once('-').context("--shapes is MIN-MAX")?;
+                shapes = (a.parse()?, b.parse()?);
+            }
+            "--background" => {
+                let v = args.next().context(usage)?;
+                let c: Vec<u8> = v
+                    .split(',')
+                    .map(str::parse)
+                    .collect::<Result<_, _>>()
+                    .context("--background is R,G,B")?;
+                background = Some(
+                    <[u8; 3]>::try_from(c)
+                        .ok()
+                        .context("--background is R,G,B")?,
+                );
+            }
+            "--only" => only = Some(args.next().context(usage)?),
+            "--eval" => eval = args.next().context(usage)?.parse().context("--eval N")?,
+            _ => positional.push(a),
+        }
+    }
+    let dir = positional.first().context(usage)?;
+    let n: usize = positional.get(1).map_or(Ok(30), |s| s.parse())?;
+    let (w, h) = match positional.get(2) {
         Some(s) => {
             let (a, b) = s.split_once('x').context("size is WxH")?;
             (a.parse()?, b.parse()?)
@@ -66,35 +116,81 @@ fn main() -> anyhow::Result<()> {
         None => (64, 48),
     };
     let dev = Device::Cpu;
-    let m = Molmo::from_dir(&dir, DType::F32, &dev)?;
-    let p = graspmolmo_data::Processor::from_dir(&dir)?;
-    let set = SyntheticPointing::new("probe", 999, n + 1, w, h);
-    let (mut own, mut swapped, mut other) = (0.0, 0.0, 0.0);
+    let m = Molmo::from_dir(dir, DType::F32, &dev)?;
+    let p = graspmolmo_data::Processor::from_dir(dir)?;
+    let set = SyntheticPointing::new("probe", 999, usize::MAX, w, h)
+        .with_shapes(shapes.0, shapes.1)
+        .with_background(background);
+    let scenes: Vec<usize> = (0..)
+        .filter(|&i| {
+            only.as_ref().is_none_or(|o| {
+                let sc = set.scene(i);
+                sc.shapes[sc.target].name() == *o
+            })
+        })
+        .take(n.max(eval) + 1)
+        .collect();
+    let (mut own, mut swapped, mut other) = ([0.0; 6], [0.0; 6], 0.0);
     let (mut img_norm, mut emb_norm) = (0.0, 0.0);
+    let mut hidden = vec![];
     for i in 0..n {
-        let ex = tokenize_with(&p, &set.get(i)?, 0, false, &dev)?;
-        let next = tokenize_with(&p, &set.get(i + 1)?, 0, false, &dev)?;
+        let ex = tokenize_with(&p, &set.get(scenes[i])?, 0, false, &dev)?;
+        let next = tokenize_with(&p, &set.get(scenes[i + 1])?, 0, false, &dev)?;
         let mut mixed = ex.clone();
         (mixed.images, mixed.image_masks) = (next.images, next.image_masks);
-        let (d, o) = target_ce(&m, &ex, &p.tokenizer)?;
-        own += d;
-        other += o;
-        swapped += target_ce(&m, &mixed, &p.tokenizer)?.0;
+        let a = target_ce(&m, &ex, &p.tokenizer)?;
+        let b = target_ce(&m, &mixed, &p.tokenizer)?;
+        for (k, (x, y)) in a.digits.iter().zip(&b.digits).enumerate() {
+            own[k] += x;
+            swapped[k] += y;
+        }
+        other += a.other;
+        hidden.push(a.first_digit_hidden);
         let (x, base) = injected(&m, &ex)?;
         img_norm += norm(&(x - &base)?)?;
         emb_norm += norm(&base)?;
     }
     let k = n.max(1) as f64;
-    println!(
-        "{n} scenes: digit CE own image {:.4}, swapped image {:.4}; other target tokens {:.4}",
-        own / k,
-        swapped / k,
-        other / k
-    );
+    let row = |v: [f64; 6]| {
+        v.iter()
+            .map(|c| format!("{:.3}", c / k))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    println!("{n} scenes, digit CE (x tens units tenths, y tens units tenths):");
+    println!("  own image     {}", row(own));
+    println!("  swapped image {}", row(swapped));
+    println!("other target tokens: CE {:.4}", other / k);
     println!(
         "norm of the injected image features {:.4e}, of the token embeddings {:.4e}",
         img_norm / k,
         emb_norm / k
     );
+    // Spread of the hidden state that predicts the first x digit, across scenes.
+    let hs = Tensor::new(hidden, &dev)?; // [n, hidden]
+    let mean = hs.mean_keepdim(0)?;
+    let spread = (hs
+        .broadcast_sub(&mean)?
+        .sqr()?
+        .sum_all()?
+        .to_scalar::<f32>()? as f64
+        / k)
+        .sqrt();
+    println!(
+        "hidden state before the first digit: |mean| {:.4}, std across scenes {:.4} ({:.2}% of |mean|)",
+        norm(&mean)?,
+        spread,
+        100.0 * spread / norm(&mean)?.max(1e-12)
+    );
+    if eval > 0 {
+        let held_out = &scenes[..eval];
+        let acc = evaluate_pointing_scenes(&m, &p, &set, held_out, &dev)?;
+        let chance = held_out.iter().map(|&i| set.target_share(i)).sum::<f64>() / eval as f64;
+        println!(
+            "held-out point accuracy (greedy, {eval} scenes): {:.1}% (chance {:.1}%)",
+            100.0 * acc,
+            100.0 * chance
+        );
+    }
     Ok(())
 }

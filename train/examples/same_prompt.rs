@@ -16,11 +16,10 @@ use graspmolmo_train::data::{Dataset, Example};
 use graspmolmo_train::run::Run;
 use graspmolmo_train::synthetic::SyntheticPointing;
 
-/// The chosen scenes of a one-shape set, optionally with the shape's name left out of the prompt.
+/// The chosen scenes of a one-shape set.
 struct SamePrompt {
     inner: SyntheticPointing,
     indices: Vec<usize>,
-    anonymous: bool,
 }
 
 impl Dataset for SamePrompt {
@@ -31,13 +30,7 @@ impl Dataset for SamePrompt {
         self.indices.len()
     }
     fn get(&self, i: usize) -> graspmolmo_train::Result<Example> {
-        let mut e = self.inner.get(self.indices[i])?;
-        if self.anonymous {
-            for m in &mut e.messages {
-                m.prompt = "point to the shape".into();
-            }
-        }
-        Ok(e)
+        self.inner.get(self.indices[i])
     }
 }
 
@@ -60,7 +53,9 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or(graspmolmo_train::synthetic::DEFAULT_RADIUS);
     let inner = SyntheticPointing::new("same-prompt", 1, usize::MAX, w, h)
         .with_shapes(1, 1)
-        .with_radius(rmin, rmax);
+        .with_radius(rmin, rmax)
+        .with_background(cfg.data.sources[0].background)
+        .with_anonymous(anonymous);
     let indices: Vec<usize> = if anonymous {
         (0..n).collect()
     } else {
@@ -70,11 +65,7 @@ fn main() -> anyhow::Result<()> {
             .collect()
     };
     let mut run = Run::new(cfg, None, &Device::Cpu)?;
-    run.sources = vec![Box::new(SamePrompt {
-        inner,
-        indices,
-        anonymous,
-    })];
+    run.sources = vec![Box::new(SamePrompt { inner, indices })];
     let summary = run.train(None, true)?;
     println!(
         "{} steps, final loss {:?}; metrics in {}",

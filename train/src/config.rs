@@ -89,6 +89,14 @@ pub struct SourceConfig {
     /// `[min, max]` (default [0.10, 0.18]).
     #[serde(default)]
     pub shape_radius: Option<(f64, f64)>,
+    /// synthetic-pointing: one background colour `[r, g, b]` for every scene (default: a random
+    /// light colour per scene).
+    #[serde(default)]
+    pub background: Option<[u8; 3]>,
+    /// synthetic-pointing: ask "point to the shape" without naming it (needs `shapes = [1, 1]`);
+    /// the answer's colour and kind then come from the image.
+    #[serde(default)]
+    pub anonymous: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -208,6 +216,9 @@ pub struct EvalConfig {
     /// Shape radius range as a fraction of the image's short side (default [0.10, 0.18]).
     #[serde(default)]
     pub shape_radius: Option<(f64, f64)>,
+    /// One background colour `[r, g, b]` for every scene (default: a random light one per scene).
+    #[serde(default)]
+    pub background: Option<[u8; 3]>,
 }
 
 /// A `shape_radius` range must satisfy 0.02 <= min <= max <= 0.45 (a shape fits the image).
@@ -305,6 +316,12 @@ impl RunConfig {
                         return bad(format!("data source {:?}: count must be > 0", s.name));
                     }
                     check_radius(s.shape_radius, &format!("data source {:?}", s.name))?;
+                    if s.anonymous && s.shapes != Some((1, 1)) {
+                        return bad(format!(
+                            "data source {:?}: anonymous prompts need shapes = [1, 1] (\"point to the shape\" is ambiguous with several)",
+                            s.name
+                        ));
+                    }
                 }
                 k => {
                     return bad(format!(

@@ -83,7 +83,9 @@ fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                             h,
                         )
                         .with_shapes(lo, hi)
-                        .with_radius(rmin, rmax),
+                        .with_radius(rmin, rmax)
+                        .with_background(s.background)
+                        .with_anonymous(s.anonymous),
                     )
                 }
             })
@@ -351,7 +353,8 @@ impl Run {
         let (rmin, rmax) = e.shape_radius.unwrap_or(DEFAULT_RADIUS);
         let set = SyntheticPointing::new("eval", e.seed, e.count, e.image_size.0, e.image_size.1)
             .with_shapes(lo, hi)
-            .with_radius(rmin, rmax);
+            .with_radius(rmin, rmax)
+            .with_background(e.background);
         evaluate_pointing(&self.model.model, &self.processor, &set, &self.device)
     }
 }
@@ -363,12 +366,24 @@ pub fn evaluate_pointing(
     set: &SyntheticPointing,
     device: &Device,
 ) -> Result<f64> {
+    let all: Vec<usize> = (0..set.len).collect();
+    evaluate_pointing_scenes(model, processor, set, &all, device)
+}
+
+/// Like [`evaluate_pointing`], over the scenes `indices` of `set`.
+pub fn evaluate_pointing_scenes(
+    model: &graspmolmo_model::Molmo,
+    processor: &Processor,
+    set: &SyntheticPointing,
+    indices: &[usize],
+    device: &Device,
+) -> Result<f64> {
     let cfg = GenerationConfig {
         max_new_tokens: 48,
         ..Default::default()
     };
     let mut hits = 0;
-    for i in 0..set.len {
+    for &i in indices {
         let scene = set.scene(i);
         let (prompt, _) = set.texts(&scene);
         let inputs = processor.process(&scene.image, &prompt)?;
@@ -397,7 +412,7 @@ pub fn evaluate_pointing(
             hits += 1;
         }
     }
-    Ok(hits as f64 / set.len.max(1) as f64)
+    Ok(hits as f64 / indices.len().max(1) as f64)
 }
 
 /// Drops metrics lines of steps after `step` (a resumed run rewrites them).

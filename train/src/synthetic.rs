@@ -71,6 +71,12 @@ pub struct SyntheticPointing {
     pub shapes: (usize, usize),
     /// Shape radius range as a fraction of the image's short side (default 0.10..0.18).
     pub radius: (f64, f64),
+    /// Background colour of every scene; `None` draws a light one per scene (each channel in
+    /// 200..240), the default.
+    pub background: Option<[u8; 3]>,
+    /// Ask "point to the shape" instead of naming it, so that the answer's colour and kind must
+    /// be read from the image (meant for one-shape scenes).
+    pub anonymous: bool,
 }
 
 /// Default number of shapes per scene.
@@ -88,7 +94,15 @@ impl SyntheticPointing {
             height,
             shapes: DEFAULT_SHAPES,
             radius: DEFAULT_RADIUS,
+            background: None,
+            anonymous: false,
         }
+    }
+
+    /// The same set with one background colour for every scene instead of a random light one.
+    pub fn with_background(mut self, background: Option<[u8; 3]>) -> Self {
+        self.background = background;
+        self
     }
 
     /// The same set with `min..=max` shapes per scene (1..=12; distinct colour-kind pairs).
@@ -103,6 +117,12 @@ impl SyntheticPointing {
     pub fn with_radius(mut self, min: f64, max: f64) -> Self {
         let lo = min.clamp(0.02, 0.45);
         self.radius = (lo, max.clamp(lo, 0.45));
+        self
+    }
+
+    /// The same set asking "point to the shape" (see [`SyntheticPointing::anonymous`]).
+    pub fn with_anonymous(mut self, anonymous: bool) -> Self {
+        self.anonymous = anonymous;
         self
     }
 
@@ -133,11 +153,13 @@ impl SyntheticPointing {
                 shapes.push(s);
             }
         }
-        let bg = [
+        // Drawn even for a fixed background so that shapes and targets do not depend on it.
+        let drawn = [
             200 + rng.below(40) as u8,
             200 + rng.below(40) as u8,
             200 + rng.below(40) as u8,
         ];
+        let bg = self.background.unwrap_or(drawn);
         let mut data = Vec::with_capacity(self.width * self.height * 3);
         for y in 0..self.height {
             for x in 0..self.width {
@@ -169,8 +191,13 @@ impl SyntheticPointing {
             x: 100.0 * s.cx / self.width as f64,
             y: 100.0 * s.cy / self.height as f64,
         };
+        let prompt = if self.anonymous {
+            "point to the shape".to_string()
+        } else {
+            format!("point to the {name}")
+        };
         (
-            format!("point to the {name}"),
+            prompt,
             format!("The {name} is here.{}", format_points(&[p], &name, &name)),
         )
     }
@@ -186,21 +213,20 @@ impl SyntheticPointing {
         }
     }
 
-    /// Chance level: the mean share of the image a target covers.
+    /// Chance level: the mean share of the image a target covers, over the first `n` scenes.
     pub fn chance(&self, n: usize) -> f64 {
-        let area = (self.width * self.height) as f64;
-        (0..n)
-            .map(|i| {
-                let sc = self.scene(i);
-                let s = sc.shapes[sc.target];
-                let inside = (0..self.height)
-                    .flat_map(|y| (0..self.width).map(move |x| (x, y)))
-                    .filter(|&(x, y)| s.contains(x as f64 + 0.5, y as f64 + 0.5))
-                    .count();
-                inside as f64 / area
-            })
-            .sum::<f64>()
-            / n.max(1) as f64
+        (0..n).map(|i| self.target_share(i)).sum::<f64>() / n.max(1) as f64
+    }
+
+    /// The share of scene `i`'s pixels inside its target shape (a uniform guess's hit rate).
+    pub fn target_share(&self, i: usize) -> f64 {
+        let sc = self.scene(i);
+        let s = sc.shapes[sc.target];
+        let inside = (0..self.height)
+            .flat_map(|y| (0..self.width).map(move |x| (x, y)))
+            .filter(|&(x, y)| s.contains(x as f64 + 0.5, y as f64 + 0.5))
+            .count();
+        inside as f64 / (self.width * self.height) as f64
     }
 }
 
@@ -272,6 +298,17 @@ mod tests {
             let s = big.scene(i).shapes[0];
             assert!((0.25 * 72.0..=0.3 * 72.0).contains(&s.r), "{}", s.r);
             assert!(s.cx >= s.r && s.cx <= 96.0 - s.r && s.cy >= s.r && s.cy <= 72.0 - s.r);
+        }
+        let anon = d.clone().with_shapes(1, 1).with_anonymous(true);
+        let (prompt, target) = anon.texts(&anon.scene(0));
+        assert_eq!(prompt, "point to the shape");
+        assert!(target.starts_with(&format!("The {} is here.", anon.scene(0).shapes[0].name())));
+        let plain = d.clone().with_background(Some([255, 255, 255]));
+        for i in 0..5 {
+            let (a, b) = (d.scene(i), plain.scene(i));
+            assert_eq!(a.shapes, b.shapes, "same shapes with a fixed background");
+            assert_eq!(a.target, b.target);
+            assert_eq!(&b.image.data[..3], &[255, 255, 255], "corner is background");
         }
         assert_eq!(
             d.clone().with_radius(0.0, 9.0).radius,

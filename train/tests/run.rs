@@ -248,6 +248,15 @@ fn bad_configs_and_examples_are_typed_errors() {
         e.to_string().contains("shapes-b") && e.to_string().contains("shape_radius"),
         "{e}"
     );
+    let anonymous = write(
+        "anonymous.toml",
+        &text.replace("seed = 2 }", "seed = 2, anonymous = true }"),
+    );
+    let e = RunConfig::from_file(&anonymous).unwrap_err();
+    assert!(
+        e.to_string().contains("shapes-b") && e.to_string().contains("shapes = [1, 1]"),
+        "{e}"
+    );
     // The CLI exits 2 on a bad config.
     let out = bin().arg("--config").arg(&unknown).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
@@ -316,6 +325,8 @@ fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_chec
         seed: None,
         shapes: None,
         shape_radius: None,
+        background: None,
+        anonymous: false,
     };
     let mut run = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
     let s = run.train(Some(2), false).unwrap();
@@ -390,14 +401,19 @@ fn a_small_crop_model_trains_and_its_checkpoint_carries_the_processor_config() {
 }
 
 #[test]
-fn the_example_pointing_config_is_valid() {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing.toml");
-    let cfg = RunConfig::from_file(&p).unwrap();
-    assert_eq!(cfg.model.init, "random");
-    let arch = graspmolmo_model::Config::from_file(cfg.model.config.as_ref().unwrap()).unwrap();
-    let pc = graspmolmo_data::ProcessorConfig::from_file(cfg.model.preprocessor_path()).unwrap();
-    assert_eq!(
-        arch.vision.image_default_input_size,
-        pc.base_image_input_size
-    );
+fn the_example_pointing_configs_are_valid() {
+    for name in ["pointing.toml", "pointing-one-shape.toml"] {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("examples")
+            .join(name);
+        let cfg = RunConfig::from_file(&p).unwrap();
+        assert_eq!(cfg.model.init, "random", "{name}");
+        let arch = graspmolmo_model::Config::from_file(cfg.model.config.as_ref().unwrap()).unwrap();
+        let pc =
+            graspmolmo_data::ProcessorConfig::from_file(cfg.model.preprocessor_path()).unwrap();
+        assert_eq!(
+            arch.vision.image_default_input_size, pc.base_image_input_size,
+            "{name}"
+        );
+    }
 }
