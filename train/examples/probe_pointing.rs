@@ -36,6 +36,9 @@ struct TargetCe {
     other: f64,
     /// Final hidden state at the position that predicts the first digit.
     first_digit_hidden: Vec<f32>,
+    /// Norms of the injected image features and of the token embeddings.
+    image_norm: f64,
+    embedding_norm: f64,
 }
 
 fn target_ce(
@@ -43,7 +46,8 @@ fn target_ce(
     ex: &TrainExample,
     tok: &graspmolmo_data::MolmoTokenizer,
 ) -> anyhow::Result<TargetCe> {
-    let (x, _) = injected(m, ex)?;
+    let (x, base) = injected(m, ex)?;
+    let (image_norm, embedding_norm) = (norm(&(&x - &base)?)?, norm(&base)?);
     let (h, _) = m.decode_hidden(x, &mut m.new_cache(), false)?;
     let logp = candle_nn::ops::log_softmax(&m.logits(&h)?.i(0)?.to_dtype(DType::F32)?, D::Minus1)?;
     let (mut digits, mut other, mut no) = (vec![], 0.0, 0.0);
@@ -67,6 +71,8 @@ fn target_ce(
         digits,
         other: other / f64::max(no, 1.0),
         first_digit_hidden: h.i((0, t))?.to_dtype(DType::F32)?.to_vec1()?,
+        image_norm,
+        embedding_norm,
     })
 }
 
@@ -146,9 +152,8 @@ fn main() -> anyhow::Result<()> {
         }
         other += a.other;
         hidden.push(a.first_digit_hidden);
-        let (x, base) = injected(&m, &ex)?;
-        img_norm += norm(&(x - &base)?)?;
-        emb_norm += norm(&base)?;
+        img_norm += a.image_norm;
+        emb_norm += a.embedding_norm;
     }
     let k = n.max(1) as f64;
     let row = |v: [f64; 6]| {

@@ -216,45 +216,38 @@ fn bad_configs_and_examples_are_typed_errors() {
     let dir = tempfile::tempdir().unwrap();
     let good = config(dir.path(), "", "max_steps = 2\nbatch_size = 1");
     let text = std::fs::read_to_string(&good).unwrap();
-    let write = |name: &str, t: &str| {
+    // Writes `text` with `from` replaced by `to` and returns the path and the config error.
+    let rejected = |name: &str, from: &str, to: &str| {
         let p = dir.path().join(name);
-        std::fs::write(&p, t).unwrap();
-        p
+        std::fs::write(&p, text.replace(from, to)).unwrap();
+        let e = RunConfig::from_file(&p).unwrap_err().to_string();
+        (p, e)
     };
-    let unknown = write(
+    let (unknown, e) = rejected(
         "unknown.toml",
-        &text.replace("max_steps = 2", "max_steps = 2\nlearning_rate = 3"),
+        "max_steps = 2",
+        "max_steps = 2\nlearning_rate = 3",
     );
-    let e = RunConfig::from_file(&unknown).unwrap_err();
-    assert!(e.to_string().contains("learning_rate"), "{e}");
-    let missing = write(
+    assert!(e.contains("learning_rate"), "{e}");
+    let (_, e) = rejected(
         "missing.toml",
-        &text.replace(
-            r#"{ name = "shapes-b", kind = "synthetic-pointing", weight = 1.0, count = 40, image_size = [48, 64], seed = 2 }"#,
-            r#"{ name = "prism", kind = "jsonl", weight = 1.0, path = "no/such/file.jsonl" }"#,
-        ),
+        r#"{ name = "shapes-b", kind = "synthetic-pointing", weight = 1.0, count = 40, image_size = [48, 64], seed = 2 }"#,
+        r#"{ name = "prism", kind = "jsonl", weight = 1.0, path = "no/such/file.jsonl" }"#,
     );
-    let e = RunConfig::from_file(&missing).unwrap_err();
-    assert!(
-        e.to_string().contains("prism") && e.to_string().contains("does not exist"),
-        "{e}"
-    );
-    let radius = write(
+    assert!(e.contains("prism") && e.contains("does not exist"), "{e}");
+    let (_, e) = rejected(
         "radius.toml",
-        &text.replace("seed = 2 }", "seed = 2, shape_radius = [0.3, 0.2] }"),
+        "seed = 2 }",
+        "seed = 2, shape_radius = [0.3, 0.2] }",
     );
-    let e = RunConfig::from_file(&radius).unwrap_err();
-    assert!(
-        e.to_string().contains("shapes-b") && e.to_string().contains("shape_radius"),
-        "{e}"
-    );
-    let anonymous = write(
+    assert!(e.contains("shapes-b") && e.contains("shape_radius"), "{e}");
+    let (_, e) = rejected(
         "anonymous.toml",
-        &text.replace("seed = 2 }", "seed = 2, anonymous = true }"),
+        "seed = 2 }",
+        "seed = 2, anonymous = true }",
     );
-    let e = RunConfig::from_file(&anonymous).unwrap_err();
     assert!(
-        e.to_string().contains("shapes-b") && e.to_string().contains("shapes = [1, 1]"),
+        e.contains("shapes-b") && e.contains("shapes = [1, 1]"),
         "{e}"
     );
     // The CLI exits 2 on a bad config.
