@@ -46,21 +46,27 @@ pub fn median(v: &[f64]) -> f64 {
     }
 }
 
-/// Per-run timings of the model benchmark.
+/// Per-run timings of the model benchmark. Each stage is timed alone, so that it can be put
+/// beside the same stage of the reference: `prefill_s` is the decoder over the prompt with the
+/// image features already computed (no vision), `first_token_s` is the whole way from the image
+/// to the first token (preprocessing, vision, prefill, argmax), which is what the reference's
+/// `generate(max_new_tokens=1)` measures.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ModelBench {
     pub seq_len: usize,
     pub crops: usize,
     pub new_tokens: usize,
+    pub preprocess_s: Vec<f64>,
     pub vision_s: Vec<f64>,
     pub prefill_s: Vec<f64>,
+    pub first_token_s: Vec<f64>,
     pub decode_tokens_per_s: Vec<f64>,
     pub load_s: f64,
     pub peak_rss_bytes: Option<u64>,
 }
 
-/// Vision encoding, prefill (decoder over the prompt with the image added) and cached decoding of
-/// `new_tokens` forced tokens, `runs` times.
+/// Preprocessing, vision encoding, prefill (decoder over the prompt with the image features
+/// added) and cached decoding of `new_tokens` greedy tokens, `runs` times.
 pub fn bench_model(
     model: &Molmo,
     processor: &Processor,
@@ -70,28 +76,37 @@ pub fn bench_model(
     runs: usize,
     load_s: f64,
 ) -> Result<ModelBench> {
-    let prepared = processor.process(image, prompt)?;
-    let img = inputs::image_inputs(&prepared, model.device())?;
-    let ids = prepared.input_ids.clone();
     let mut out = ModelBench {
-        seq_len: ids.len(),
-        crops: prepared.n_crops,
+        seq_len: 0,
+        crops: 0,
         new_tokens,
+        preprocess_s: vec![],
         vision_s: vec![],
         prefill_s: vec![],
+        first_token_s: vec![],
         decode_tokens_per_s: vec![],
         load_s,
         peak_rss_bytes: None,
     };
     for run in 0..runs {
+        let start = Instant::now();
+        let prepared = processor.process(image, prompt)?;
+        let img = inputs::image_inputs(&prepared, model.device())?;
+        out.preprocess_s.push(start.elapsed().as_secs_f64());
+        (out.seq_len, out.crops) = (prepared.input_ids.len(), prepared.n_crops);
         let t = Instant::now();
         let encoded = model.encode_image(&img)?;
         out.vision_s.push(t.elapsed().as_secs_f64());
         let t = Instant::now();
         let mut cache = model.new_cache();
-        let logits = model.forward(std::slice::from_ref(&ids), Some(&encoded), &mut cache)?;
+        let logits = model.forward(
+            std::slice::from_ref(&prepared.input_ids),
+            Some(&encoded),
+            &mut cache,
+        )?;
         let mut next = graspmolmo_model::generation::argmax(&logits.squeeze(0)?.to_vec1::<f32>()?);
         out.prefill_s.push(t.elapsed().as_secs_f64());
+        out.first_token_s.push(start.elapsed().as_secs_f64());
         let t = Instant::now();
         for _ in 0..new_tokens {
             let logits = model.forward(&[vec![next]], None, &mut cache)?;
@@ -103,6 +118,7 @@ pub fn bench_model(
             run,
             vision = out.vision_s[run],
             prefill = out.prefill_s[run],
+            first_token = out.first_token_s[run],
             "bench run"
         );
     }

@@ -37,6 +37,7 @@ pub struct MolmoRunner {
 impl MolmoRunner {
     /// Loads `dir` (config.json, safetensors, tokenizer.json, preprocessor_config.json).
     pub fn from_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        graspmolmo_weights::hub::check_model_dir(dir)?;
         let processor = Processor::from_dir(dir)?;
         let model = Molmo::from_dir(dir, dtype, device)?;
         Ok(Self { model, processor })

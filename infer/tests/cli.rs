@@ -28,6 +28,16 @@ fn png_of(preprocess_fixture: &str) -> PathBuf {
     )
 }
 
+/// The first image of the preprocess fixture's index.
+fn any_preprocess_png() -> PathBuf {
+    let cases = read_json("preprocess/preprocess_cases.json");
+    let (_, first) = cases["images"]
+        .as_object()
+        .and_then(|m| m.iter().next())
+        .expect("preprocess_cases.json lists images");
+    fixture("preprocess").join(first["png"].as_str().expect("png of the fixture image"))
+}
+
 #[test]
 fn generate_prints_the_reference_greedy_tokens() {
     let outputs = read_json("molmo-tiny/outputs.json");
@@ -149,7 +159,7 @@ fn missing_model_exits_with_code_2() {
         .args(["inputs", "--model"])
         .arg(fixture("molmo-tiny"))
         .arg("--image")
-        .arg(fixture("preprocess/img_64x48.png"))
+        .arg(any_preprocess_png())
         .args(["--prompt", "hi", "--out", "/nonexistent/dir/x.safetensors"])
         .output()
         .unwrap();

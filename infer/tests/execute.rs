@@ -197,6 +197,58 @@ fn bad_inputs_and_refused_plans_move_nothing_and_write_no_log() {
     assert!(!dir.path().join("missing").exists());
 }
 
+/// Comma lists that start with a minus sign are values, not flags (FR3 joint 4 is always negative).
+#[test]
+fn negative_numbers_are_accepted_in_their_natural_form() {
+    let joints = "-0.1,-0.78,0,-2.35,0,1.57,0.78";
+    let o = bin()
+        .args(["robot", "fk", "--joints", joints, "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fk: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let want: Vec<f64> = joints.split(',').map(|v| v.parse().unwrap()).collect();
+    assert_eq!(fk["joints"], serde_json::json!(want));
+    let tcp: Vec<Vec<f64>> = serde_json::from_value(fk["tcp"].clone()).unwrap();
+    // The TCP as x,y,z,qx,qy,qz,qw, rotated so that some components are negative.
+    let m = nalgebra::Matrix3::from_fn(|r, c| tcp[r][c]);
+    let q = nalgebra::UnitQuaternion::from_matrix(&m);
+    let q = if q.w > 0.0 {
+        -q.into_inner()
+    } else {
+        q.into_inner()
+    };
+    let pose = format!(
+        "{},{},{},{},{},{},{}",
+        tcp[0][3], tcp[1][3], tcp[2][3], q.i, q.j, q.k, q.w
+    );
+    assert!(pose.starts_with('-') || pose.contains(",-"));
+    let o = bin()
+        .args(["robot", "ik", "--pose", &pose, "--seed", joints, "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ik: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let back: Vec<Vec<f64>> = serde_json::from_value(ik["tcp"].clone()).unwrap();
+    for i in 0..3 {
+        assert!((back[i][3] - tcp[i][3]).abs() < 1e-4);
+    }
+    // A pose whose first number is negative.
+    let o = bin()
+        .args(["robot", "ik", "--pose", "-0.3,0.4,0.3,1,0,0,0", "--json"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("unexpected argument"), "{err}");
+    // A malformed list is still a bad-input error that names the value.
+    let o = bin()
+        .args(["robot", "fk", "--joints", "-0.1,-x,0,-2.35,0,1.57,0.78"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("\"-x\""));
+}
+
 #[test]
 fn robot_fk_and_ik_round_trip_on_the_command_line() {
     let o = bin()

@@ -237,11 +237,16 @@ fn bad_inputs_exit_with_code_2() {
     let scene = Scene::new();
     let model = fixture("molmo-tiny-pointer");
     let model = model.to_str().unwrap();
-    // RGB and depth of different sizes.
+    // Every size comes from the fixture: the depth is [H, W] (the RGB's size).
+    let (h, w) = match scene.fx.dims("depth")[..] {
+        [h, w] => (h, w),
+        ref d => panic!("grasp-match depth has shape {d:?}, expected [H, W]"),
+    };
+    // RGB and depth of different sizes (one column more).
     let big = scene.path("big.png");
     std::fs::write(
         &big,
-        RgbImage::from_raw(65, 48, vec![0; 65 * 48 * 3])
+        RgbImage::from_raw(w + 1, h, vec![0; (w + 1) * h * 3])
             .unwrap()
             .encode_png()
             .unwrap(),
@@ -264,11 +269,11 @@ fn bad_inputs_exit_with_code_2() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("same size"));
-    // Depth all zero.
+    // Depth all zero, of the RGB's size.
     let zero = scene.path("zero.npy");
     std::fs::write(
         &zero,
-        encode_f64(&zero, &[48, 64], &[0.0; 48 * 64]).unwrap(),
+        encode_f64(&zero, &[h, w], &vec![0.0; h * w]).unwrap(),
     )
     .unwrap();
     let out = scene
@@ -332,12 +337,12 @@ fn predict_many_encodes_once_and_equals_single_predictions() {
     let tasks = ["hold the bottle", "open the bottle"];
     let before = predictor.runner.model.vision_encodings();
     let both = predictor
-        .predict_many(frame, &tasks, &[&grasps, &grasps[..20]])
+        .predict_many(frame, &tasks, &[&grasps, &grasps[..grasps.len() / 2]])
         .unwrap();
     assert_eq!(predictor.runner.model.vision_encodings() - before, 1);
     for (task, (p, set)) in tasks
         .iter()
-        .zip(both.iter().zip([&grasps[..], &grasps[..20]]))
+        .zip(both.iter().zip([&grasps[..], &grasps[..grasps.len() / 2]]))
     {
         let single = predictor.predict(frame, task, set).unwrap();
         assert_eq!(&single, p);
@@ -418,5 +423,100 @@ fn committed_sample_scene_is_what_the_generator_makes() {
         in_volume * 10 >= scene.grasps.len() * 7,
         "only {in_volume} of {} grasps touch the scene",
         scene.grasps.len()
+    );
+}
+
+/// A wrong `--model` folder is reported as such, not as the first file a loader opens.
+#[test]
+fn a_missing_or_non_model_folder_is_named_as_such() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nonexistent");
+    let not_a_model = dir.path().join("empty");
+    std::fs::create_dir(&not_a_model).unwrap();
+    std::fs::copy(
+        fixture("molmo-tiny-pointer/tokenizer.json"),
+        not_a_model.join("tokenizer.json"),
+    )
+    .unwrap();
+    for (model, needle) in [
+        (&missing, "does not exist"),
+        (&not_a_model, "is not a model: it has no config.json"),
+    ] {
+        for sub in ["demo", "generate"] {
+            let mut c = bin();
+            c.arg(sub).arg("--model").arg(model);
+            if sub == "generate" {
+                c.args(["--prompt", "hello"]);
+            } else {
+                c.arg("--out").arg(dir.path().join("out"));
+            }
+            let out = c.output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{sub}: {err}");
+            assert!(
+                err.contains(&format!("model folder {}", model.display())) && err.contains(needle),
+                "{sub}: {err}"
+            );
+            assert!(!err.contains("file not found"), "{sub}: {err}");
+        }
+    }
+    assert!(!dir.path().join("out").exists());
+}
+
+/// `bad_inputs_exit_with_code_2` takes every size from the fixture files: run it (in a child
+/// process of this test binary) on a same-layout fixture set whose frame is 80x60 instead.
+#[test]
+fn bad_inputs_follow_another_fixture_set() {
+    const CHILD: &str = "GRASPMOLMO_TEST_ALT_FIXTURES_CHILD";
+    if std::env::var_os(CHILD).is_some() {
+        return;
+    }
+    let alt = tempfile::tempdir().unwrap();
+    let model = alt.path().join("molmo-tiny-pointer");
+    std::fs::create_dir_all(&model).unwrap();
+    for e in std::fs::read_dir(fixture("molmo-tiny-pointer")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
+    }
+    // The grasp-match frame resampled (nearest) to 80x60: depth and RGB.
+    let (w, h) = (80usize, 60usize);
+    let fx = Fixture::load();
+    let (h0, w0) = (fx.dims("depth")[0], fx.dims("depth")[1]);
+    let src = |x: usize, y: usize| (y * h0 / h, x * w0 / w);
+    let depth0 = fx.f64s("depth");
+    let depth: Vec<f64> = (0..h * w)
+        .map(|i| {
+            let (y, x) = src(i % w, i / w);
+            depth0[y * w0 + x]
+        })
+        .collect();
+    let mut tensors = fx.tensors.clone();
+    tensors.insert(
+        "depth".into(),
+        candle_core::Tensor::from_vec(depth, (h, w), &Device::Cpu).unwrap(),
+    );
+    let gm = alt.path().join("grasp-match");
+    std::fs::create_dir_all(&gm).unwrap();
+    candle_core::safetensors::save(&tensors, gm.join("grasp_cases.safetensors")).unwrap();
+    let rgb0 = RgbImage::open(fixture("grasp-match/rgb.png")).unwrap();
+    let mut rgb = vec![0u8; w * h * 3];
+    for (i, px) in rgb.chunks_exact_mut(3).enumerate() {
+        let (y, x) = src(i % w, i / w);
+        let s = (y * rgb0.width + x) * 3;
+        px.copy_from_slice(&rgb0.data[s..s + 3]);
+    }
+    let png = RgbImage::from_raw(w, h, rgb).unwrap().encode_png().unwrap();
+    std::fs::write(gm.join("rgb.png"), png).unwrap();
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args(["bad_inputs_exit_with_code_2", "--exact", "--nocapture"])
+        .env("GRASPMOLMO_FIXTURES", alt.path())
+        .env(CHILD, "1")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && log.contains("1 passed"),
+        "{log}\n{}",
+        String::from_utf8_lossy(&out.stderr)
     );
 }

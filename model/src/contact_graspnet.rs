@@ -7,6 +7,7 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::ops::MlpEpilogue;
 use crate::point_ops::{farthest_point_sample, knn3, radius_tables};
 use crate::{ModelError, Result};
 
@@ -684,7 +685,7 @@ fn epilogue(
         });
     }
     if src.device().is_cpu() && src.dtype() == DType::F32 {
-        let op = Epilogue {
+        let op = MlpEpilogue {
             per: r / g,
             pool,
             scale: &bn.scale,
@@ -711,124 +712,6 @@ fn epilogue(
     } else {
         y
     })
-}
-
-struct Epilogue<'a> {
-    per: usize,
-    pool: usize,
-    scale: &'a [f32],
-    shift: &'a [f32],
-}
-
-impl Epilogue<'_> {
-    /// `src_row(r)` gives input row r; the result has `n_rows / pool` rows of `h`.
-    fn run<'s>(
-        &self,
-        n_rows: usize,
-        h: usize,
-        offset: &[f32],
-        src_row: impl Fn(usize) -> Option<&'s [f32]> + Sync,
-    ) -> candle_core::Result<Vec<f32>> {
-        use rayon::prelude::*;
-        let out_rows = n_rows / self.pool;
-        let mut out: Vec<f32> = Vec::with_capacity(out_rows * h);
-        let (scale, shift) = (self.scale, self.shift);
-        let failed = std::sync::atomic::AtomicBool::new(false);
-        out.spare_capacity_mut()
-            .par_chunks_mut(h * 16)
-            .enumerate()
-            .for_each(|(chunk, o)| {
-                for (oi, orow) in o.chunks_exact_mut(h).enumerate() {
-                    let row = chunk * 16 + oi;
-                    for c in orow.iter_mut() {
-                        c.write(f32::NEG_INFINITY);
-                    }
-                    for k in 0..self.pool {
-                        let r = row * self.pool + k;
-                        let Some(x) = src_row(r) else {
-                            failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                            return;
-                        };
-                        let off = &offset[(r / self.per) * h..(r / self.per + 1) * h];
-                        for c in 0..h {
-                            let v = (x[c] + off[c]).max(0.0) * scale[c] + shift[c];
-                            // SAFETY: written with -inf just above.
-                            let cur = unsafe { orow[c].assume_init_mut() };
-                            if v > *cur || k == 0 {
-                                *cur = v;
-                            }
-                        }
-                    }
-                }
-            });
-        if failed.into_inner() {
-            candle_core::bail!("epilogue: a gathered row index is out of range");
-        }
-        // SAFETY: every element of the spare capacity was written above (each output row is
-        // initialised to -inf before its pooled values).
-        unsafe { out.set_len(out_rows * h) };
-        Ok(out)
-    }
-}
-
-fn f32_slice<'a>(
-    s: &'a candle_core::CpuStorage,
-    l: &candle_core::Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    crate::cpu::contiguous_f32(s, l, &format!("epilogue {what}"))
-}
-
-impl candle_core::CustomOp2 for Epilogue<'_> {
-    fn name(&self) -> &'static str {
-        "cgn-epilogue"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let x = f32_slice(s1, l1, "input")?;
-        let off = f32_slice(s2, l2, "offset")?;
-        let (r, h) = l1.shape().dims2()?;
-        let out = self.run(r, h, off, |i| x.get(i * h..(i + 1) * h))?;
-        Ok((candle_core::CpuStorage::F32(out), (r / self.pool, h).into()))
-    }
-}
-
-impl candle_core::CustomOp3 for Epilogue<'_> {
-    fn name(&self) -> &'static str {
-        "cgn-gather-epilogue"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-        s3: &candle_core::CpuStorage,
-        l3: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let src = f32_slice(s1, l1, "source")?;
-        let rows = match (s2, l2.contiguous_offsets()) {
-            (candle_core::CpuStorage::U32(v), Some((a, b))) => &v[a..b],
-            _ => candle_core::bail!("epilogue: rows must be a contiguous u32 tensor"),
-        };
-        let off = f32_slice(s3, l3, "offset")?;
-        let h = l1.shape().dims2()?.1;
-        let out = self.run(rows.len(), h, off, |i| {
-            let j = *rows.get(i)? as usize;
-            src.get(j * h..(j + 1) * h)
-        })?;
-        Ok((
-            candle_core::CpuStorage::F32(out),
-            (rows.len() / self.pool, h).into(),
-        ))
-    }
 }
 
 /// The `state_dict` entries the network does not use: the package computes

@@ -3,19 +3,21 @@
 //! Contact-GraspNet grasp proposer (PointNet++ with its point-set operations).
 //! No file formats or CLI here: weights come through a candle `VarBuilder` (see `graspmolmo-weights`).
 
+mod alloc;
 pub mod contact_graspnet;
-mod cpu;
 pub mod error;
 pub mod generation;
 pub mod loading;
 pub mod molmo;
+mod ops;
 pub mod point_ops;
 
+pub use alloc::keep_freed_memory;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
-pub use cpu::keep_freed_memory;
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
-pub use molmo::{AutogradScope, Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
+pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
+pub use ops::AutogradScope;
 
 pub type Result<T> = std::result::Result<T, ModelError>;
 

@@ -9,6 +9,7 @@ use candle_core::{DType, Device, IndexOp, Module, Tensor, D};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use serde::Deserialize;
 
+use crate::ops::{differentiable, quick_gelu, softmax_last};
 use crate::{ModelError, Result};
 
 // ------------------------------------------------------------------------------------------------
@@ -307,133 +308,6 @@ struct LayerNorm {
     eps: f32,
 }
 
-thread_local! {
-    static DIFFERENTIABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// While alive, Molmo forwards on this thread use ops that have a backward pass: candle's fused
-/// softmax, layer norm, RMS norm and rotary kernels have none, so training swaps in the composed
-/// versions (same math, slower). Inference never needs it.
-pub struct AutogradScope {
-    previous: bool,
-}
-
-impl AutogradScope {
-    pub fn enter() -> Self {
-        Self {
-            previous: DIFFERENTIABLE.with(|d| d.replace(true)),
-        }
-    }
-}
-
-impl Drop for AutogradScope {
-    fn drop(&mut self) {
-        DIFFERENTIABLE.with(|d| d.set(self.previous));
-    }
-}
-
-fn differentiable() -> bool {
-    DIFFERENTIABLE.with(|d| d.get())
-}
-
-/// Softmax over the last axis: candle's fused kernel, or under [`AutogradScope`] our fused CPU op
-/// with a backward pass (the composed ops elsewhere).
-fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
-    if !differentiable() {
-        return candle_nn::ops::softmax_last_dim(x);
-    }
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
-        x.contiguous()?.apply_op1(SoftmaxLast)
-    } else {
-        candle_nn::ops::softmax(x, D::Minus1)
-    }
-}
-
-/// Row softmax of a contiguous f32 tensor (max-subtracted), rows in parallel.
-struct SoftmaxLast;
-
-/// A contiguous f32 tensor's data and its last dimension (the row length).
-fn f32_rows<'a>(
-    s: &'a candle_core::CpuStorage,
-    l: &candle_core::Layout,
-) -> candle_core::Result<(&'a [f32], usize)> {
-    let d = l.dims().last().copied().unwrap_or(1).max(1);
-    Ok((crate::cpu::contiguous_f32(s, l, "softmax input")?, d))
-}
-
-impl candle_core::CustomOp1 for SoftmaxLast {
-    fn name(&self) -> &'static str {
-        "softmax-last-autograd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let (src, d) = f32_rows(storage, layout)?;
-        let mut dst = vec![0f32; src.len()];
-        dst.par_chunks_mut(d)
-            .zip(src.par_chunks(d))
-            .for_each(|(o, x)| {
-                let m = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let mut sum = 0f32;
-                for (o, &v) in o.iter_mut().zip(x) {
-                    *o = (v - m).exp();
-                    sum += *o;
-                }
-                for o in o.iter_mut() {
-                    *o /= sum;
-                }
-            });
-        Ok((candle_core::CpuStorage::F32(dst), layout.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        _arg: &Tensor,
-        res: &Tensor,
-        grad_res: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        // dx = y * (g - sum(g * y)) per row.
-        Ok(Some(res.contiguous()?.apply_op2_no_bwd(
-            &grad_res.contiguous()?,
-            &SoftmaxLastBwd,
-        )?))
-    }
-}
-
-struct SoftmaxLastBwd;
-
-impl candle_core::CustomOp2 for SoftmaxLastBwd {
-    fn name(&self) -> &'static str {
-        "softmax-last-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let (y, d) = f32_rows(s1, l1)?;
-        let (g, _) = f32_rows(s2, l2)?;
-        let mut dst = vec![0f32; y.len()];
-        dst.par_chunks_mut(d)
-            .zip(y.par_chunks(d).zip(g.par_chunks(d)))
-            .for_each(|(o, (y, g))| {
-                let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-                for ((o, &y), &g) in o.iter_mut().zip(y).zip(g) {
-                    *o = y * (g - dot);
-                }
-            });
-        Ok((candle_core::CpuStorage::F32(dst), l1.shape().clone()))
-    }
-}
-
 fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<LayerNorm> {
     Ok(LayerNorm {
         weight: vb.get(size, "weight")?.to_dtype(DType::F32)?,
@@ -450,59 +324,6 @@ impl Module for LayerNorm {
                 .to_dtype(x.dtype());
         }
         candle_nn::ops::layer_norm(&xf, &self.weight, &self.bias, self.eps)?.to_dtype(x.dtype())
-    }
-}
-
-/// `x * sigmoid(1.702 x)`, CLIP's activation. On CPU f32 one fused, parallel pass (the composed
-/// ops would make three passes, one of them single-threaded); elsewhere the composed ops.
-fn quick_gelu(x: &Tensor) -> candle_core::Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
-        x.contiguous()?.apply_op1(QuickGelu)
-    } else {
-        x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
-    }
-}
-
-struct QuickGelu;
-
-impl candle_core::CustomOp1 for QuickGelu {
-    fn name(&self) -> &'static str {
-        "quick-gelu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let (candle_core::CpuStorage::F32(v), Some((a, b))) =
-            (storage, layout.contiguous_offsets())
-        else {
-            candle_core::bail!("quick-gelu expects a contiguous f32 tensor")
-        };
-        let src = &v[a..b];
-        let mut dst = vec![0f32; src.len()];
-        dst.par_chunks_mut(1 << 14)
-            .zip(src.par_chunks(1 << 14))
-            .for_each(|(d, s)| {
-                for (d, &x) in d.iter_mut().zip(s) {
-                    *d = x / (1.0 + (-1.702 * x).exp());
-                }
-            });
-        Ok((candle_core::CpuStorage::F32(dst), layout.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad_res: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        // d/dx x s(ax) = s + a x s (1 - s), with s = sigmoid(ax).
-        let s = candle_nn::ops::sigmoid(&(arg * 1.702)?)?;
-        let ds = (&s + ((arg * 1.702)? * &s)?.mul(&(1.0 - &s)?)?)?;
-        Ok(Some(grad_res.mul(&ds)?))
     }
 }
 

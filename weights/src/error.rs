@@ -80,6 +80,8 @@ pub enum WeightsError {
     },
     #[error("cannot get {what}: {reason}")]
     Fetch { what: String, reason: String },
+    #[error("model folder {dir} {reason}")]
+    NotAModel { dir: PathBuf, reason: String },
     #[error("tensor {name}: {source}")]
     Tensor {
         name: String,

@@ -61,11 +61,39 @@ fn hub_error(repo: &str, revision: &str, file: &str, reason: String) -> WeightsE
     }
 }
 
-/// A folder holding every file of the model: the folder itself, or the hub snapshot (downloaded
-/// with a progress bar when missing and the network is allowed).
+/// Checks that `dir` is a model folder (it exists and holds `config.json`), so that a wrong path
+/// is reported as such rather than as the first file a loader happens to open.
+pub fn check_model_dir(dir: &Path) -> Result<()> {
+    let not = |reason: String| WeightsError::NotAModel {
+        dir: dir.to_path_buf(),
+        reason,
+    };
+    if !dir.exists() {
+        return Err(not("does not exist (pass a model folder or a Hugging Face repo id such as allenai/GraspMolmo)".into()));
+    }
+    if !dir.is_dir() {
+        return Err(not(
+            "is not a folder (pass the folder holding config.json, not a file in it)".into(),
+        ));
+    }
+    if !dir.join("config.json").is_file() {
+        return Err(not(format!(
+            "is not a model: it has no config.json (a model folder holds {} and model.safetensors or its .index.json)",
+            REQUIRED.join(", ")
+        )));
+    }
+    Ok(())
+}
+
+/// A folder holding every file of the model: the folder itself (checked with
+/// [`check_model_dir`]), or the hub snapshot (downloaded with a progress bar when missing and
+/// the network is allowed).
 pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
     let (repo_id, revision) = match source {
-        ModelSource::Dir(d) => return Ok(d.clone()),
+        ModelSource::Dir(d) => {
+            check_model_dir(d)?;
+            return Ok(d.clone());
+        }
         ModelSource::Hub { repo, revision } => (repo.as_str(), revision.as_str()),
     };
     let cache = Cache::new(cache_dir());

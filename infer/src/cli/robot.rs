@@ -1,5 +1,5 @@
 //! The robot side of the CLI: `graspmolmo execute` (a prediction to a checked grasp plan, run on
-//! an arm, logged to MCAP) and `graspmolmo robot fk|ik`.
+//! an arm, logged to MCAP), `graspmolmo robot fk|ik` and `graspmolmo bench robot`.
 
 use std::path::{Path, PathBuf};
 
@@ -18,9 +18,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 /// Exit code of `execute` when the plan is refused by a safety check (nothing moved).
 pub const EXIT_REFUSED: u8 = 4;
 
-fn arg(what: &'static str, why: String) -> anyhow::Error {
-    InferError::Argument { what, why }.into()
-}
+use super::bad_arg as arg;
 
 fn robot_err(e: RobotError) -> anyhow::Error {
     match e {
@@ -30,14 +28,12 @@ fn robot_err(e: RobotError) -> anyhow::Error {
     }
 }
 
-pub fn parse_joints(s: &str) -> Result<Joints, String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>().map_err(|e| format!("{t:?}: {e}")))
-        .collect::<Result<_, _>>()?;
-    if v.len() != DOF || v.iter().any(|x| !x.is_finite()) {
+/// `q1,..,q7` in radians.
+fn parse_joints(s: &str) -> Result<Joints, String> {
+    let v = super::parse_numbers(s)?;
+    if v.len() != DOF {
         return Err(format!(
-            "expected {DOF} finite joint angles (rad), got {}",
+            "expected {DOF} joint angles (rad), got {}",
             v.len()
         ));
     }
@@ -54,7 +50,7 @@ fn arm(limits: Option<&Path>) -> anyhow::Result<Fr3> {
 }
 
 /// `graspmolmo robot fk`.
-pub fn run_fk(joints: &Joints, limits: Option<&Path>, json: bool) -> anyhow::Result<u8> {
+fn run_fk(joints: &Joints, limits: Option<&Path>, json: bool) -> anyhow::Result<u8> {
     let a = arm(limits)?;
     if !a.limits.within(joints, 0.0) {
         return Err(arg(
@@ -97,20 +93,16 @@ fn parse_pose(s: &str) -> anyhow::Result<Isometry3<f64>> {
         })?;
         return isometry(&m, "pose").map_err(robot_err);
     }
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| {
-            arg(
-                "pose",
-                format!("{s:?} is neither a file nor x,y,z,qx,qy,qz,qw: {e}"),
-            )
-        })?;
-    if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
+    let v = super::parse_numbers(s).map_err(|e| {
+        arg(
+            "pose",
+            format!("{s:?} is neither a file nor x,y,z,qx,qy,qz,qw: {e}"),
+        )
+    })?;
+    if v.len() != 7 {
         return Err(arg(
             "pose",
-            format!("expected 7 finite numbers x,y,z,qx,qy,qz,qw, got {s:?}"),
+            format!("expected 7 numbers x,y,z,qx,qy,qz,qw, got {s:?}"),
         ));
     }
     let q = nalgebra::Quaternion::new(v[6], v[3], v[4], v[5]);
@@ -127,7 +119,7 @@ fn parse_pose(s: &str) -> anyhow::Result<Isometry3<f64>> {
 }
 
 /// `graspmolmo robot ik`.
-pub fn run_ik(
+fn run_ik(
     pose: &str,
     seed: Option<&Joints>,
     limits: Option<&Path>,
@@ -183,23 +175,90 @@ fn chosen_grasp(path: &Path) -> anyhow::Result<Isometry3<f64>> {
         .map_err(|e| arg("prediction", format!("{}: {e}", path.display())))
 }
 
-/// Inputs of `graspmolmo execute`.
-pub struct ExecuteArgs<'a> {
-    pub prediction: &'a Path,
-    pub calibration: &'a Path,
-    pub robot: &'a str,
+/// `graspmolmo execute`: a prediction's chosen grasp, run on a Franka FR3.
+#[derive(clap::Args)]
+pub struct ExecuteArgs {
+    /// prediction.json of `graspmolmo predict --out` (or its --json output).
+    #[arg(long)]
+    pub prediction: PathBuf,
+    /// Hand-eye calibration JSON: {"type": "eye_to_hand", "base_from_camera": 4x4} or {"type": "eye_in_hand", "flange_from_camera": 4x4, "capture_joints": [7]}.
+    #[arg(long)]
+    pub calibration: PathBuf,
+    /// Execution backend: sim (the real FR3 backend comes later).
+    #[arg(long, default_value = "sim")]
+    pub robot: String,
+    /// Plan and check only.
+    #[arg(long)]
     pub dry_run: bool,
-    pub log: Option<&'a Path>,
-    pub rgb: Option<&'a Path>,
-    pub depth: Option<&'a Path>,
+    /// Write the episode to this MCAP file (its folder must exist).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// The frame's RGB (logged).
+    #[arg(long)]
+    pub rgb: Option<PathBuf>,
+    /// The frame's depth (collision checks against its cloud; logged).
+    #[arg(long, requires = "intrinsics")]
+    pub depth: Option<PathBuf>,
+    /// Metres per depth unit (0.001 for millimetre PNGs).
+    #[arg(long, default_value_t = 0.001)]
     pub depth_scale: f64,
-    pub intrinsics: Option<&'a Path>,
-    pub limits: Option<&'a Path>,
+    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
+    #[arg(long)]
+    pub intrinsics: Option<PathBuf>,
+    /// Joint limits JSON overriding the FR3 datasheet table.
+    #[arg(long)]
+    pub limits: Option<PathBuf>,
+    #[arg(long)]
     pub json: bool,
 }
 
+/// `graspmolmo robot`: FR3 kinematics.
+#[derive(clap::Subcommand)]
+pub enum RobotCommand {
+    /// Flange and hand-TCP poses (base frame, metres; JSON: 4x4 row-major) of a joint configuration.
+    Fk {
+        /// q1,..,q7 in radians (negative values as they are: --joints -0.1,-0.78,0,-2.35,0,1.57,0.78).
+        #[arg(long, value_parser = parse_joints, allow_hyphen_values = true)]
+        joints: Joints,
+        #[arg(long)]
+        limits: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Joints reaching a hand-TCP pose (4x4 JSON file, or x,y,z,qx,qy,qz,qw in the base frame).
+    Ik {
+        #[arg(long, allow_hyphen_values = true)]
+        pose: String,
+        /// Start of the search; the solution keeps this elbow when it can (default: the ready pose).
+        #[arg(long, value_parser = parse_joints, allow_hyphen_values = true)]
+        seed: Option<Joints>,
+        #[arg(long)]
+        limits: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+impl RobotCommand {
+    pub fn run(self) -> anyhow::Result<u8> {
+        match self {
+            RobotCommand::Fk {
+                joints,
+                limits,
+                json,
+            } => run_fk(&joints, limits.as_deref(), json),
+            RobotCommand::Ik {
+                pose,
+                seed,
+                limits,
+                json,
+            } => run_ik(&pose, seed.as_ref(), limits.as_deref(), json),
+        }
+    }
+}
+
 /// `graspmolmo execute`: every check runs before anything moves or any file is written.
-pub fn run_execute(a: &ExecuteArgs<'_>) -> anyhow::Result<u8> {
+pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
     if a.robot != "sim" {
         return Err(arg(
             "robot",
@@ -209,7 +268,7 @@ pub fn run_execute(a: &ExecuteArgs<'_>) -> anyhow::Result<u8> {
             ),
         ));
     }
-    if let Some(log) = a.log {
+    if let Some(log) = &a.log {
         let dir = log
             .parent()
             .filter(|d| !d.as_os_str().is_empty())
@@ -221,23 +280,25 @@ pub fn run_execute(a: &ExecuteArgs<'_>) -> anyhow::Result<u8> {
             ));
         }
     }
-    let fr3 = arm(a.limits)?;
-    let camera_from_grasp = chosen_grasp(a.prediction)?;
-    let hand_eye = HandEye::from_file(a.calibration).map_err(robot_err)?;
+    let fr3 = arm(a.limits.as_deref())?;
+    let camera_from_grasp = chosen_grasp(&a.prediction)?;
+    let hand_eye = HandEye::from_file(&a.calibration).map_err(robot_err)?;
     let base_from_camera = hand_eye.base_from_camera(&fr3);
     let base_from_grasp = base_from_camera * camera_from_grasp;
     let k = a
         .intrinsics
+        .as_deref()
         .map(Intrinsics::from_file)
         .transpose()
         .map_err(InferError::from)?;
-    let depth = match (a.depth, &k) {
+    let depth = match (a.depth.as_deref(), &k) {
         (Some(d), Some(_)) => Some(DepthImage::open(d, a.depth_scale).map_err(InferError::from)?),
         (Some(_), None) => return Err(arg("depth", "--depth needs --intrinsics".into())),
         _ => None,
     };
     let rgb = a
         .rgb
+        .as_deref()
         .map(RgbImage::open)
         .transpose()
         .map_err(InferError::from)?;
@@ -298,6 +359,7 @@ pub fn run_execute(a: &ExecuteArgs<'_>) -> anyhow::Result<u8> {
     let mut robot = SimRobot::new(fr3.clone(), READY);
     let mut log = a
         .log
+        .as_deref()
         .map(EpisodeLog::create)
         .transpose()
         .map_err(robot_err)?;

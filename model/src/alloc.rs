@@ -1,5 +1,4 @@
-//! Helpers of the fused CPU kernels (custom ops) of both networks, and the allocator setting the
-//! binaries use.
+//! The allocator setting the binaries use (the fused CPU kernels live in `ops`).
 
 /// Keeps freed memory mapped for reuse when the binary's global allocator is mimalloc: without
 /// it, the large intermediates of every layer go back to the OS and are faulted in (zeroed) again
@@ -10,16 +9,4 @@ pub fn keep_freed_memory() {
     const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
     // SAFETY: setting an allocator option is thread-safe and only changes when memory is purged.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-}
-
-/// The data of a contiguous f32 CPU tensor, or an error naming `what`.
-pub(crate) fn contiguous_f32<'a>(
-    s: &'a candle_core::CpuStorage,
-    l: &candle_core::Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => candle_core::bail!("{what} must be a contiguous f32 tensor"),
-    }
 }

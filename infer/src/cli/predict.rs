@@ -1,0 +1,446 @@
+//! `graspmolmo predict` (an RGB-D frame, tasks and candidate grasps to the chosen grasp) and
+//! `graspmolmo demo` (the same on the sample scene built into the binary).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::ValueEnum;
+use graspmolmo_data::RgbImage;
+use graspmolmo_infer::InferError;
+use graspmolmo_model::GenerationConfig;
+
+use super::propose::{self, ProposerArgs};
+use super::{open_image, DtypeArg};
+
+/// Exit code of `predict` when an answer holds no point (the `NoPoint` outcome).
+pub const EXIT_NO_POINT: u8 = 3;
+
+/// `graspmolmo predict`.
+#[derive(clap::Args)]
+pub struct PredictCmd {
+    /// Hugging Face repo id (default allenai/GraspMolmo; found in the hub cache, HF_HUB_OFFLINE honoured) or a model folder.
+    #[arg(long, default_value = graspmolmo_weights::hub::DEFAULT_REPO)]
+    model: String,
+    /// Revision of a hub model (branch, tag or commit).
+    #[arg(long)]
+    revision: Option<String>,
+    #[command(flatten)]
+    frame: FrameArgs,
+    /// Candidate grasps, [K, 4, 4] .npy, camera frame, ACRONYM/Franka convention. Without it,
+    /// the built-in Contact-GraspNet proposes them (see `graspmolmo fetch proposer`).
+    #[arg(long)]
+    grasps: Option<PathBuf>,
+    /// Frame of --grasps: camera, or world (M2T2's default output; needs --camera-pose).
+    #[arg(long, value_enum, default_value = "camera", requires = "grasps")]
+    grasps_frame: GraspsFrame,
+    /// Convention of --grasps: acronym (Franka hand, §1.1) or taskgrasp (x approach, origin 0.09 m along it).
+    #[arg(long, value_enum, default_value = "acronym", requires = "grasps")]
+    grasps_convention: GraspsConvention,
+    /// The task ("pour me some tea"); repeat for several tasks about the same frame (one image encoding).
+    #[arg(long, required = true)]
+    task: Vec<String>,
+    #[command(flatten)]
+    predict: PredictArgs,
+    #[command(flatten)]
+    proposer: ProposerArgs,
+}
+
+/// `graspmolmo demo`.
+#[derive(clap::Args)]
+pub struct DemoCmd {
+    /// Hugging Face repo id or model folder (tests/fixtures/molmo-tiny-pointer works offline).
+    #[arg(long, default_value = graspmolmo_weights::hub::DEFAULT_REPO)]
+    model: String,
+    #[arg(long)]
+    revision: Option<String>,
+    #[arg(long, default_value = "pour me some tea")]
+    task: Vec<String>,
+    #[command(flatten)]
+    predict: PredictArgs,
+    /// Propose the candidates with Contact-GraspNet instead of using the scene's stored grasps.
+    #[arg(long)]
+    propose: bool,
+    #[command(flatten)]
+    proposer: ProposerArgs,
+}
+
+impl PredictCmd {
+    pub fn run(self) -> anyhow::Result<u8> {
+        let PredictCmd {
+            model,
+            revision,
+            frame,
+            grasps,
+            grasps_frame,
+            grasps_convention,
+            task,
+            predict,
+            proposer,
+        } = self;
+        use graspmolmo_data::{DepthImage, Intrinsics};
+        use graspmolmo_infer::proposer::{FileProposer, GraspConvention, ProposerScene};
+        use graspmolmo_infer::GraspProposer;
+        let rgb = open_image(&frame.rgb)?;
+        let depth = DepthImage::open(&frame.depth, frame.depth_scale).map_err(InferError::from)?;
+        let k = Intrinsics::from_file(&frame.intrinsics).map_err(InferError::from)?;
+        let candidates = match &grasps {
+            Some(g) => {
+                let world_from_camera = match grasps_frame {
+                    GraspsFrame::Camera => None,
+                    GraspsFrame::World => {
+                        Some(
+                            proposer
+                                .camera_pose()?
+                                .ok_or_else(|| InferError::Argument {
+                                    what: "grasps-frame",
+                                    why: "world-frame grasps need --camera-pose".into(),
+                                })?,
+                        )
+                    }
+                };
+                let file = FileProposer {
+                    grasps: g.clone(),
+                    confidences: None,
+                    world_from_camera,
+                    convention: match grasps_convention {
+                        GraspsConvention::Acronym => GraspConvention::Acronym,
+                        GraspsConvention::Taskgrasp => GraspConvention::TaskGrasp,
+                    },
+                };
+                let empty = graspmolmo_data::PointCloud::default();
+                let proposals = file
+                    .propose(&ProposerScene {
+                        cloud: &empty,
+                        world_from_camera: None,
+                        mask: None,
+                    })
+                    .map_err(InferError::from)?;
+                Candidates::Given(proposals.into_iter().map(|p| p.pose).collect())
+            }
+            None => Candidates::Propose {
+                pose: proposer.camera_pose()?,
+                args: Box::new(proposer),
+            },
+        };
+        predict_and_report(
+            &model,
+            revision.as_deref(),
+            &SceneFiles {
+                rgb,
+                depth,
+                k,
+                candidates,
+            },
+            &task,
+            &predict,
+        )
+    }
+}
+
+impl DemoCmd {
+    pub fn run(self) -> anyhow::Result<u8> {
+        let DemoCmd {
+            model,
+            revision,
+            task,
+            predict,
+            propose,
+            proposer,
+        } = self;
+        use graspmolmo_data::{geometry::grasps_from_npy, npy::NpyArray};
+        use graspmolmo_data::{DepthImage, Intrinsics};
+        let [rgb, depth, intrinsics, grasps, camera_pose] = SAMPLE_SCENE;
+        let rgb = RgbImage::decode(rgb).map_err(InferError::from)?;
+        let depth = DepthImage::decode_png(depth, 0.001).map_err(InferError::from)?;
+        let k =
+            Intrinsics::from_json(std::str::from_utf8(intrinsics)?).map_err(InferError::from)?;
+        let name = Path::new("sample-scene/grasps.npy");
+        let candidates = grasps_from_npy(
+            &NpyArray::from_bytes(grasps, name).map_err(InferError::from)?,
+            name,
+        )
+        .map_err(InferError::from)?;
+        let candidates = if propose {
+            let m: [[f64; 4]; 4] = serde_json::from_slice(camera_pose)?;
+            Candidates::Propose {
+                pose: Some(
+                    proposer
+                        .camera_pose()?
+                        .unwrap_or(graspmolmo_data::WorldFromCamera::from_matrix_unchecked(m)),
+                ),
+                args: Box::new(proposer),
+            }
+        } else {
+            Candidates::Given(candidates)
+        };
+        let mut predict = predict;
+        if predict.out.is_none() {
+            predict.out = Some(PathBuf::from("graspmolmo-demo"));
+        }
+        let code = predict_and_report(
+            &model,
+            revision.as_deref(),
+            &SceneFiles {
+                rgb,
+                depth,
+                k,
+                candidates,
+            },
+            &task,
+            &predict,
+        )?;
+        if let Some(out) = &predict.out {
+            eprintln!(
+                "wrote {} and {}",
+                out.join("prediction.json").display(),
+                out.join("overlay.png").display()
+            );
+        }
+        Ok(code)
+    }
+}
+
+#[derive(clap::Args)]
+pub struct FrameArgs {
+    /// RGB image (PNG or JPEG).
+    #[arg(long)]
+    rgb: PathBuf,
+    /// Depth image: 16-bit PNG or [H, W] .npy, same size as the RGB.
+    #[arg(long)]
+    depth: PathBuf,
+    /// Metres per depth unit (0.001 for millimetre PNGs).
+    #[arg(long, default_value_t = 0.001)]
+    depth_scale: f64,
+    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
+    #[arg(long)]
+    intrinsics: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct PredictArgs {
+    /// Prompt template: graspmolmo (the original) or molmo-point (the paper's Molmo baseline).
+    #[arg(long, default_value = "graspmolmo")]
+    template: String,
+    #[arg(long, default_value_t = 256)]
+    max_new_tokens: usize,
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: DtypeArg,
+    /// Drop candidates whose grasp point is a fallback farther than this (metres).
+    #[arg(long)]
+    max_fallback_distance: Option<f64>,
+    /// Write prediction.json and overlay.png (overlay_<i>.png for further tasks) into this folder.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the whole prediction as JSON (an array with several tasks).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum GraspsFrame {
+    Camera,
+    World,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum GraspsConvention {
+    Acronym,
+    Taskgrasp,
+}
+
+/// The inputs of one prediction run, as read from files or the built-in scene.
+struct SceneFiles {
+    rgb: RgbImage,
+    depth: graspmolmo_data::DepthImage,
+    k: graspmolmo_data::Intrinsics,
+    candidates: Candidates,
+}
+
+/// Where a prediction's candidates come from.
+enum Candidates {
+    Given(Vec<graspmolmo_data::CameraFromGrasp>),
+    /// Proposed by Contact-GraspNet on the frame's cloud.
+    Propose {
+        args: Box<ProposerArgs>,
+        pose: Option<graspmolmo_data::WorldFromCamera>,
+    },
+}
+
+/// Loads the model, runs the tasks, prints and writes the predictions; returns the exit code.
+fn predict_and_report(
+    model: &str,
+    revision: Option<&str>,
+    scene: &SceneFiles,
+    tasks: &[String],
+    args: &PredictArgs,
+) -> anyhow::Result<u8> {
+    use graspmolmo_data::{PromptTemplate, RgbdFrame};
+    use graspmolmo_infer::{FrameRef, GraspPredictor, Outcome, PredictOptions};
+    use graspmolmo_weights::hub::ModelSource;
+    let SceneFiles {
+        rgb,
+        depth,
+        k,
+        candidates,
+    } = scene;
+    let template = PromptTemplate::parse(&args.template).ok_or_else(|| InferError::Argument {
+        what: "template",
+        why: format!("{:?} is not graspmolmo or molmo-point", args.template),
+    })?;
+    let frame = RgbdFrame::new(rgb.clone(), depth.clone(), *k).map_err(InferError::from)?;
+    let cloud = frame.cloud();
+    let (candidates, proposals) = match candidates {
+        Candidates::Given(c) => (c.clone(), None),
+        Candidates::Propose { args, pose } => {
+            let proposer = args.load()?;
+            let run = propose::propose(&proposer, &cloud, pose.as_ref(), None)?;
+            if run.proposals.is_empty() {
+                return Err(InferError::Argument {
+                    what: "candidates",
+                    why: format!(
+                        "Contact-GraspNet proposed no grasp above confidence {} (try a lower --threshold or give --grasps)",
+                        args.threshold
+                    ),
+                }
+                .into());
+            }
+            let poses = run.proposals.iter().map(|p| p.pose).collect();
+            (poses, Some(run.proposals))
+        }
+    };
+    let candidates = &candidates;
+    let options = PredictOptions {
+        template,
+        generation: GenerationConfig {
+            max_new_tokens: args.max_new_tokens,
+            ..Default::default()
+        },
+        matching: graspmolmo_infer::matcher::MatchOptions {
+            max_fallback_distance: args.max_fallback_distance,
+            ..Default::default()
+        },
+    };
+    if let Some(out) = &args.out {
+        if out.exists() && !out.is_dir() {
+            return Err(InferError::Argument {
+                what: "out",
+                why: format!("{} exists and is not a folder", out.display()),
+            }
+            .into());
+        }
+    }
+    let device = graspmolmo_model::default_device();
+    let predictor = GraspPredictor::load(
+        &ModelSource::parse(model, revision),
+        args.dtype.into(),
+        &device,
+        options,
+    )?;
+    let task_refs: Vec<&str> = tasks.iter().map(String::as_str).collect();
+    let preds = predictor.predict_many(
+        FrameRef {
+            rgb,
+            cloud: &cloud,
+            intrinsics: k,
+        },
+        &task_refs,
+        &[candidates],
+    )?;
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        if let Some(p) = &proposals {
+            propose::write_proposal_files(out, p)?;
+        }
+        let json = if preds.len() == 1 {
+            serde_json::to_vec_pretty(&preds[0])?
+        } else {
+            serde_json::to_vec_pretty(&preds)?
+        };
+        graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json)
+            .map_err(InferError::from)?;
+        for (i, p) in preds.iter().enumerate() {
+            let (ranking, chosen) = match &p.outcome {
+                Outcome::Chosen { index, ranking, .. } => {
+                    (ranking.as_slice(), Some(&candidates[*index]))
+                }
+                Outcome::NoPoint { .. } => (&[][..], None),
+            };
+            let base = match &proposals {
+                Some(_) => graspmolmo_infer::draw::draw_grasps(
+                    rgb,
+                    k,
+                    candidates,
+                    &predictor.options.matching.gripper,
+                ),
+                None => rgb.clone(),
+            };
+            let drawn = graspmolmo_infer::draw::draw_match(
+                &base,
+                k,
+                ranking,
+                chosen,
+                p.point.as_ref().and_then(|q| q.pixel),
+                &predictor.options.matching.gripper,
+            );
+            let name = if i == 0 {
+                "overlay.png".to_string()
+            } else {
+                format!("overlay_{i}.png")
+            };
+            graspmolmo_weights::fsutil::write_atomic(
+                &out.join(name),
+                &drawn.encode_png().map_err(InferError::from)?,
+            )
+            .map_err(InferError::from)?;
+        }
+    }
+    if args.json {
+        if preds.len() == 1 {
+            println!("{}", serde_json::to_string(&preds[0])?);
+        } else {
+            println!("{}", serde_json::to_string(&preds)?);
+        }
+    } else {
+        for p in &preds {
+            println!("task: {}", p.task);
+            match &p.outcome {
+                Outcome::Chosen { index, pose, .. } => {
+                    if let Some(d) = &p.description {
+                        println!("  description: {d}");
+                    }
+                    if let Some(pt) = &p.point {
+                        let px = pt.pixel.unwrap_or([f64::NAN; 2]);
+                        println!(
+                            "  point: x={} y={} (pixel {:.1}, {:.1})",
+                            pt.x, pt.y, px[0], px[1]
+                        );
+                    }
+                    println!("  chosen grasp {index} (camera frame):");
+                    for row in pose {
+                        println!(
+                            "    {:>10.6} {:>10.6} {:>10.6} {:>10.6}",
+                            row[0], row[1], row[2], row[3]
+                        );
+                    }
+                }
+                Outcome::NoPoint { raw_text, reason } => {
+                    println!("  no point: {reason}\n  answer: {raw_text:?}")
+                }
+            }
+        }
+    }
+    Ok(if preds.iter().any(|p| p.chosen().is_none()) {
+        EXIT_NO_POINT
+    } else {
+        0
+    })
+}
+
+/// The sample scene's files, built into the binary (`assets/sample-scene`, made by `graspmolmo sample-scene`).
+const SAMPLE_SCENE: [&[u8]; 5] = [
+    include_bytes!("../../../assets/sample-scene/rgb.png"),
+    include_bytes!("../../../assets/sample-scene/depth.png"),
+    include_bytes!("../../../assets/sample-scene/intrinsics.json"),
+    include_bytes!("../../../assets/sample-scene/grasps.npy"),
+    include_bytes!("../../../assets/sample-scene/camera_pose.json"),
+];
