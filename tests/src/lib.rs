@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod https;
+
 /// The fixture root: `$GRASPMOLMO_FIXTURES` if set, else this crate's `fixtures/` folder.
 pub fn fixtures_dir() -> PathBuf {
     match std::env::var_os("GRASPMOLMO_FIXTURES") {

@@ -1,5 +1,6 @@
 //! Atomic file writes: data goes to a temporary file beside the target, is synced, then renamed,
 //! so a reader never sees a half-written file and a killed writer leaves the old one intact.
+//! Downloads stream the same way, with a progress bar and an optional sha256 check.
 
 use std::io::Write;
 use std::path::Path;
@@ -40,4 +41,88 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(io)
+}
+
+/// Streams `reader` into `path` atomically, with a progress bar on stderr labelled `label`
+/// (`len` bytes expected when known). With `sha256`, the content must hash to it (lower-case
+/// hex) or nothing is written. Returns the number of bytes written.
+pub fn download_to(
+    mut reader: impl std::io::Read,
+    path: &Path,
+    len: Option<u64>,
+    label: &str,
+    sha256: Option<&str>,
+) -> Result<u64> {
+    use sha2::Digest;
+    let io = |source| WeightsError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.incomplete", std::process::id()));
+    let bar = indicatif::ProgressBar::new(len.unwrap_or(0));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} {bar:40} {bytes}/{total_bytes} ({bytes_per_sec}, {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("downloading {label}"));
+    let mut hasher = sha2::Sha256::new();
+    let result = (|| -> std::io::Result<u64> {
+        let mut out = std::fs::File::create(&tmp)?;
+        let mut buf = vec![0u8; 1 << 16];
+        let mut total = 0u64;
+        loop {
+            let n = reader.read(&mut buf)?;
+            if n == 0 {
+                break;
+            }
+            out.write_all(&buf[..n])?;
+            hasher.update(&buf[..n]);
+            total += n as u64;
+            bar.inc(n as u64);
+        }
+        out.sync_all()?;
+        Ok(total)
+    })();
+    bar.finish_and_clear();
+    let total = match result {
+        Ok(t) => t,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(io(e));
+        }
+    };
+    if let Some(want) = len.filter(|&l| l != total) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(WeightsError::Fetch {
+            what: label.to_string(),
+            reason: format!("the connection closed after {total} of {want} bytes"),
+        });
+    }
+    if let Some(want) = sha256 {
+        let found: String = hasher
+            .finalize()
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        if found != want {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(WeightsError::Checksum {
+                path: path.to_path_buf(),
+                expected: want.to_string(),
+                found,
+            });
+        }
+    }
+    std::fs::rename(&tmp, path).map_err(io)?;
+    Ok(total)
 }

@@ -1,6 +1,8 @@
 //! Resolving a model by Hugging Face repo id (default `allenai/GraspMolmo`) or local folder, with
 //! the standard hub cache (`HF_HUB_CACHE`, else `HF_HOME/hub`, else `~/.cache/huggingface/hub`), so
 //! models fetched by the Python tools are found; `HF_HUB_OFFLINE=1` never touches the network.
+//! Downloads go to `HF_ENDPOINT` (default huggingface.co) with `HF_TOKEN` (or the token file),
+//! through [`crate::http`] (system certificates, `SSL_CERT_FILE`, `HTTPS_PROXY` / `NO_PROXY`).
 
 use std::path::{Path, PathBuf};
 
@@ -98,11 +100,10 @@ pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
     };
     let cache = Cache::new(cache_dir());
     let repo = Repo::with_revision(repo_id.to_string(), RepoType::Model, revision.to_string());
-    let cached = cache.repo(repo.clone());
     let offline = offline();
-    let mut api = None;
+    let mut remote: Option<Remote> = None;
     let mut fetch = |file: &str, required: bool| -> Result<Option<PathBuf>> {
-        if let Some(p) = cached.get(file) {
+        if let Some(p) = cached_file(&cache, &repo, file) {
             return Ok(Some(p));
         }
         if offline {
@@ -121,26 +122,32 @@ pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
                 ),
             ));
         }
-        if api.is_none() {
-            let built = hf_hub::api::sync::ApiBuilder::from_cache(cache.clone())
-                .with_progress(true)
-                .build()
+        if remote.is_none() {
+            let client = crate::http::HttpClient::from_env()
                 .map_err(|e| hub_error(repo_id, revision, file, e.to_string()))?;
-            api = Some(built.repo(repo.clone()));
+            remote = Some(Remote {
+                client,
+                endpoint: endpoint(),
+                token: std::env::var("HF_TOKEN")
+                    .ok()
+                    .filter(|t| !t.trim().is_empty())
+                    .or_else(|| cache.token()),
+            });
         }
-        let Some(api) = api.as_ref() else {
-            unreachable!("api was just built")
+        let Some(remote) = remote.as_ref() else {
+            unreachable!("remote was just set")
         };
-        match api.get(file) {
+        match remote.download(&cache, &repo, file) {
             Ok(p) => Ok(Some(p)),
-            Err(_) if !required => Ok(None),
+            Err(Download::NotFound) if !required => Ok(None),
             Err(e) => Err(hub_error(
                 repo_id,
                 revision,
                 file,
                 format!(
-                    "download failed ({e}); without network, fetch the model elsewhere into the hub \
+                    "download from {} failed ({e}); without network, fetch the model elsewhere into the hub \
                      cache ({}; HF_HUB_CACHE / HF_HOME) and set HF_HUB_OFFLINE=1, or pass a local folder",
+                    remote.endpoint,
                     cache.path().display()
                 ),
             )),
@@ -182,4 +189,177 @@ pub fn resolve(source: &ModelSource) -> Result<PathBuf> {
     }
     let config = first.unwrap_or_default();
     Ok(config.parent().map(Path::to_path_buf).unwrap_or_default())
+}
+
+/// The hub's address: `HF_ENDPOINT` (a mirror), else huggingface.co.
+pub fn endpoint() -> String {
+    std::env::var("HF_ENDPOINT")
+        .ok()
+        .map(|e| e.trim().trim_end_matches('/').to_string())
+        .filter(|e| !e.is_empty())
+        .unwrap_or_else(|| "https://huggingface.co".to_string())
+}
+
+/// A cached file of `repo` at its revision: through `refs/<revision>`, or directly under
+/// `snapshots/<revision>` when the revision is a commit hash.
+fn cached_file(cache: &Cache, repo: &Repo, file: &str) -> Option<PathBuf> {
+    if let Some(p) = cache.repo(repo.clone()).get(file) {
+        return Some(p);
+    }
+    let rev = repo.revision();
+    let is_commit = rev.len() == 40 && rev.bytes().all(|b| b.is_ascii_hexdigit());
+    let p = cache
+        .path()
+        .join(repo.folder_name())
+        .join("snapshots")
+        .join(rev)
+        .join(file);
+    (is_commit && p.is_file()).then_some(p)
+}
+
+/// The hub over HTTP, for files missing from the cache.
+struct Remote {
+    client: crate::http::HttpClient,
+    endpoint: String,
+    token: Option<String>,
+}
+
+/// Why a hub file could not be downloaded.
+#[derive(Debug, thiserror::Error)]
+enum Download {
+    #[error("the repository has no such file (HTTP 404)")]
+    NotFound,
+    #[error(transparent)]
+    Http(#[from] crate::http::HttpError),
+    #[error("{0}")]
+    Other(String),
+}
+
+impl Remote {
+    /// Downloads `file` into the cache in the layout of the Python tools (`blobs/<etag>`,
+    /// `snapshots/<commit>/<file>` linking to it, `refs/<revision>`), as huggingface_hub does:
+    /// a ranged GET without redirects gives the commit and etag, then the content follows any
+    /// redirect (LFS files live on a CDN). The blob is written to a temporary file and renamed,
+    /// and checked against its sha256 when the etag is one.
+    fn download(
+        &self,
+        cache: &Cache,
+        repo: &Repo,
+        file: &str,
+    ) -> std::result::Result<PathBuf, Download> {
+        let url = format!(
+            "{}/{}/resolve/{}/{file}",
+            self.endpoint,
+            repo_url_path(repo),
+            repo.revision().replace('/', "%2F")
+        );
+        let auth = self.token.as_ref().map(|t| format!("Bearer {t}"));
+        let mut headers = vec![("Range", "bytes=0-0")];
+        if let Some(a) = &auth {
+            headers.push(("Authorization", a.as_str()));
+        }
+        // Metadata: follow relative redirects only (a renamed repo), stop at a CDN redirect.
+        let mut meta_url = url.clone();
+        let meta = loop {
+            let resp = match self.client.request("GET", &meta_url, &headers) {
+                Err(crate::http::HttpError::Status { status: 404, .. }) => {
+                    return Err(Download::NotFound)
+                }
+                other => other?,
+            };
+            let relative = resp.header("Location").is_some_and(|l| l.starts_with('/'));
+            match crate::http::redirect_target(&meta_url, &resp)? {
+                Some(next) if relative => meta_url = next,
+                _ => break resp,
+            }
+        };
+        let commit = meta
+            .header("X-Repo-Commit")
+            .map(str::to_string)
+            .ok_or_else(|| {
+                Download::Other(format!(
+                    "{url}: no X-Repo-Commit header (not a hub server?)"
+                ))
+            })?;
+        let etag = meta
+            .header("X-Linked-Etag")
+            .or_else(|| meta.header("ETag"))
+            .map(|e| e.trim_start_matches("W/").trim_matches('"').to_string())
+            .filter(|e| !e.is_empty() && !e.contains(['/', '\\', '.']))
+            .ok_or_else(|| Download::Other(format!("{url}: no usable ETag header")))?;
+        let content_url = crate::http::redirect_target(&meta_url, &meta)?.unwrap_or(url.clone());
+        drop(meta);
+        let root = cache.path().join(repo.folder_name());
+        let blob = root.join("blobs").join(&etag);
+        let pointer = root.join("snapshots").join(&commit).join(file);
+        let io = |p: &Path, e: std::io::Error| Download::Other(format!("{}: {e}", p.display()));
+        if !blob.is_file() {
+            let dir = root.join("blobs");
+            std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+            let mut get_headers = vec![];
+            if let Some(a) = &auth {
+                get_headers.push(("Authorization", a.as_str()));
+            }
+            let resp = self.client.get(&content_url, &get_headers)?;
+            let len = resp
+                .header("Content-Length")
+                .and_then(|v| v.parse::<u64>().ok());
+            let expect_sha = (etag.len() == 64 && etag.bytes().all(|b| b.is_ascii_hexdigit()))
+                .then(|| etag.to_ascii_lowercase());
+            crate::fsutil::download_to(resp.into_reader(), &blob, len, file, expect_sha.as_deref())
+                .map_err(|e| Download::Other(e.to_string()))?;
+        }
+        if let Some(dir) = pointer.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        }
+        if !pointer.exists() {
+            link_or_copy(&blob, &pointer).map_err(|e| io(&pointer, e))?;
+        }
+        if repo.revision() != commit {
+            cache
+                .repo(repo.clone())
+                .create_ref(&commit)
+                .map_err(|e| io(&root.join("refs"), e))?;
+        }
+        Ok(pointer)
+    }
+}
+
+/// `owner/name` for models, `datasets/owner/name` and `spaces/owner/name` otherwise.
+fn repo_url_path(repo: &Repo) -> String {
+    let folder = repo.folder_name();
+    let (kind, id) = folder.split_once("--").unwrap_or(("models", &folder));
+    let id = id.replacen("--", "/", 1);
+    match kind {
+        "models" => id,
+        other => format!("{other}/{id}"),
+    }
+}
+
+/// The snapshot entry: a relative symlink to the blob as the Python tools make it, or a copy
+/// where links are not allowed.
+fn link_or_copy(blob: &Path, pointer: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        let depth = pointer
+            .strip_prefix(
+                blob.parent()
+                    .and_then(Path::parent)
+                    .unwrap_or(Path::new("")),
+            )
+            .map(|p| p.components().count().saturating_sub(1))
+            .unwrap_or(0);
+        let mut rel = PathBuf::new();
+        for _ in 0..depth {
+            rel.push("..");
+        }
+        rel.push("blobs");
+        rel.push(blob.file_name().unwrap_or_default());
+        if std::os::unix::fs::symlink(&rel, pointer).is_ok() {
+            return Ok(());
+        }
+    }
+    let tmp = pointer.with_extension(format!("{}.partial", std::process::id()));
+    std::fs::copy(blob, &tmp)?;
+    std::fs::rename(&tmp, pointer)
 }
