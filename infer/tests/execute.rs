@@ -197,6 +197,20 @@ fn bad_inputs_and_refused_plans_move_nothing_and_write_no_log() {
     assert!(!dir.path().join("missing").exists());
 }
 
+/// `robot ik --pose POSE --seed SEED` solves for a TCP at `tcp`'s position (within 0.1 mm).
+fn assert_ik_reaches(pose: &str, seed: &str, tcp: &[Vec<f64>]) {
+    let o = bin()
+        .args(["robot", "ik", "--pose", pose, "--seed", seed, "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ik: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let back: Vec<Vec<f64>> = serde_json::from_value(ik["tcp"].clone()).unwrap();
+    for i in 0..3 {
+        assert!((back[i][3] - tcp[i][3]).abs() < 1e-4);
+    }
+}
+
 /// Comma lists that start with a minus sign are values, not flags (FR3 joint 4 is always negative).
 #[test]
 fn negative_numbers_are_accepted_in_their_natural_form() {
@@ -223,16 +237,7 @@ fn negative_numbers_are_accepted_in_their_natural_form() {
         tcp[0][3], tcp[1][3], tcp[2][3], q.i, q.j, q.k, q.w
     );
     assert!(pose.starts_with('-') || pose.contains(",-"));
-    let o = bin()
-        .args(["robot", "ik", "--pose", &pose, "--seed", joints, "--json"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let ik: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let back: Vec<Vec<f64>> = serde_json::from_value(ik["tcp"].clone()).unwrap();
-    for i in 0..3 {
-        assert!((back[i][3] - tcp[i][3]).abs() < 1e-4);
-    }
+    assert_ik_reaches(&pose, joints, &tcp);
     // A pose whose first number is negative.
     let o = bin()
         .args(["robot", "ik", "--pose", "-0.3,0.4,0.3,1,0,0,0", "--json"])
@@ -266,18 +271,11 @@ fn robot_fk_and_ik_round_trip_on_the_command_line() {
     let tcp: Vec<Vec<f64>> = serde_json::from_value(fk["tcp"].clone()).unwrap();
     let pose = std::env::temp_dir().join(format!("tcp-{}.json", std::process::id()));
     std::fs::write(&pose, serde_json::to_string(&tcp).unwrap()).unwrap();
-    let o = bin()
-        .args(["robot", "ik", "--pose"])
-        .arg(&pose)
-        .args(["--seed", "0.1,-0.5,0.2,-2.0,0.1,1.8,0.5", "--json"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let ik: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let back: Vec<Vec<f64>> = serde_json::from_value(ik["tcp"].clone()).unwrap();
-    for i in 0..3 {
-        assert!((back[i][3] - tcp[i][3]).abs() < 1e-4);
-    }
+    assert_ik_reaches(
+        pose.to_str().unwrap(),
+        "0.1,-0.5,0.2,-2.0,0.1,1.8,0.5",
+        &tcp,
+    );
     let _ = std::fs::remove_file(&pose);
     // Out of reach and malformed input: exit 1 (unreachable) / 2 (bad input).
     let o = bin()

@@ -141,12 +141,8 @@ impl HttpsServer {
     }
 }
 
-fn serve(
-    s: &mut (impl Read + Write),
-    routes: &Mutex<Routes>,
-    seen: &Mutex<Vec<String>>,
-) -> std::io::Result<()> {
-    let mut reader = BufReader::new(&mut *s);
+/// The request line of an HTTP request head; the header lines are read and dropped.
+fn read_head(reader: &mut impl BufRead) -> std::io::Result<String> {
     let mut line = String::new();
     reader.read_line(&mut line)?;
     loop {
@@ -155,8 +151,17 @@ fn serve(
             break;
         }
     }
+    Ok(line.trim().to_string())
+}
+
+fn serve(
+    s: &mut (impl Read + Write),
+    routes: &Mutex<Routes>,
+    seen: &Mutex<Vec<String>>,
+) -> std::io::Result<()> {
+    let mut reader = BufReader::new(&mut *s);
+    let line = read_head(&mut reader)?;
     drop(reader);
-    let line = line.trim().to_string();
     seen.lock().expect("lock").push(line.clone());
     let mut parts = line.split_whitespace();
     let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
@@ -221,14 +226,7 @@ impl ConnectProxy {
 
 fn tunnel(client: TcpStream, count: &AtomicUsize) -> std::io::Result<()> {
     let mut reader = BufReader::new(client.try_clone()?);
-    let mut line = String::new();
-    reader.read_line(&mut line)?;
-    loop {
-        let mut h = String::new();
-        if reader.read_line(&mut h)? == 0 || h == "\r\n" || h == "\n" {
-            break;
-        }
-    }
+    let line = read_head(&mut reader)?;
     let mut parts = line.split_whitespace();
     let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
     let mut client_w = client.try_clone()?;

@@ -1,11 +1,11 @@
 //! The `graspmolmo` subcommands, one module each: their clap arguments and what they run.
 //! `main.rs` only parses, sets up logging and maps errors to exit codes.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::DType;
 use clap::ValueEnum;
-use graspmolmo_data::RgbImage;
+use graspmolmo_data::{DepthImage, Intrinsics, RgbImage};
 use graspmolmo_infer::InferError;
 
 pub mod bench;
@@ -35,6 +35,40 @@ impl From<DtypeArg> for DType {
             DtypeArg::Bf16 => DType::BF16,
             DtypeArg::F16 => DType::F16,
         }
+    }
+}
+
+/// An optional depth frame: `--depth` with `--intrinsics`, and `--depth-scale`.
+#[derive(clap::Args, Clone)]
+pub struct DepthArgs {
+    /// Depth image: 16-bit PNG or [H, W] .npy (with --intrinsics).
+    #[arg(long, requires = "intrinsics")]
+    pub depth: Option<PathBuf>,
+    /// Metres per depth unit (0.001 for millimetre PNGs).
+    #[arg(long, default_value_t = 0.001)]
+    pub depth_scale: f64,
+    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
+    #[arg(long)]
+    pub intrinsics: Option<PathBuf>,
+}
+
+impl DepthArgs {
+    /// The intrinsics and the depth image, each when given.
+    pub fn load(&self) -> anyhow::Result<(Option<Intrinsics>, Option<DepthImage>)> {
+        let k = self
+            .intrinsics
+            .as_deref()
+            .map(Intrinsics::from_file)
+            .transpose()
+            .map_err(InferError::from)?;
+        let depth = match (&self.depth, &k) {
+            (Some(d), Some(_)) => {
+                Some(DepthImage::open(d, self.depth_scale).map_err(InferError::from)?)
+            }
+            (Some(_), None) => return Err(bad_arg("depth", "--depth needs --intrinsics".into())),
+            (None, _) => None,
+        };
+        Ok((k, depth))
     }
 }
 

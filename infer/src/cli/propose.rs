@@ -157,15 +157,8 @@ pub struct ProposeArgs {
     /// Camera-frame cloud, [N, 3] or [H, W, 3] .npy (metres).
     #[arg(long, conflicts_with = "depth", required_unless_present = "depth")]
     pub cloud: Option<PathBuf>,
-    /// Depth image: 16-bit PNG or [H, W] .npy (with --intrinsics).
-    #[arg(long, requires = "intrinsics")]
-    pub depth: Option<PathBuf>,
-    /// Metres per depth unit (0.001 for millimetre PNGs).
-    #[arg(long, default_value_t = 0.001)]
-    pub depth_scale: f64,
-    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
-    #[arg(long)]
-    pub intrinsics: Option<PathBuf>,
+    #[command(flatten)]
+    pub frame: super::DepthArgs,
     /// RGB image, for --overlay.
     #[arg(long)]
     pub rgb: Option<PathBuf>,
@@ -216,9 +209,7 @@ impl FetchCommand {
 pub fn run_propose(a: &ProposeArgs) -> anyhow::Result<u8> {
     let ProposeArgs {
         cloud: cloud_path,
-        depth,
-        depth_scale,
-        intrinsics,
+        frame,
         rgb,
         mask,
         out,
@@ -226,27 +217,11 @@ pub fn run_propose(a: &ProposeArgs) -> anyhow::Result<u8> {
         proposer: args,
         json,
     } = a;
-    let (cloud_path, depth, intrinsics, rgb, mask, overlay, depth_scale, json) = (
-        cloud_path.as_deref(),
-        depth.as_deref(),
-        intrinsics.as_deref(),
-        rgb.as_deref(),
-        mask.as_deref(),
-        overlay.as_deref(),
-        *depth_scale,
-        *json,
-    );
-    use graspmolmo_data::Intrinsics;
-    let k = intrinsics
-        .map(Intrinsics::from_file)
-        .transpose()
-        .map_err(InferError::from)?;
+    let (rgb, mask, overlay, json) = (rgb.as_deref(), mask.as_deref(), overlay.as_deref(), *json);
+    let (k, depth) = frame.load()?;
     let (cloud, depth_img) = match (cloud_path, depth, &k) {
         (Some(c), _, _) => (PointCloud::from_npy(c).map_err(InferError::from)?, None),
-        (None, Some(d), Some(k)) => {
-            let img = DepthImage::open(d, depth_scale).map_err(InferError::from)?;
-            (img.to_cloud(k), Some(img))
-        }
+        (None, Some(img), Some(k)) => (img.to_cloud(k), Some(img)),
         _ => {
             return Err(InferError::Argument {
                 what: "input",

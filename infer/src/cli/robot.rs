@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use graspmolmo_data::{DepthImage, Intrinsics, RgbImage};
+use graspmolmo_data::RgbImage;
 use graspmolmo_infer::InferError;
 use graspmolmo_robot::calibration::{isometry, matrix, HandEye};
 use graspmolmo_robot::fr3::{
@@ -197,14 +197,8 @@ pub struct ExecuteArgs {
     #[arg(long)]
     pub rgb: Option<PathBuf>,
     /// The frame's depth (collision checks against its cloud; logged).
-    #[arg(long, requires = "intrinsics")]
-    pub depth: Option<PathBuf>,
-    /// Metres per depth unit (0.001 for millimetre PNGs).
-    #[arg(long, default_value_t = 0.001)]
-    pub depth_scale: f64,
-    /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
-    #[arg(long)]
-    pub intrinsics: Option<PathBuf>,
+    #[command(flatten)]
+    pub frame: super::DepthArgs,
     /// Joint limits JSON overriding the FR3 datasheet table.
     #[arg(long)]
     pub limits: Option<PathBuf>,
@@ -285,17 +279,7 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
     let hand_eye = HandEye::from_file(&a.calibration).map_err(robot_err)?;
     let base_from_camera = hand_eye.base_from_camera(&fr3);
     let base_from_grasp = base_from_camera * camera_from_grasp;
-    let k = a
-        .intrinsics
-        .as_deref()
-        .map(Intrinsics::from_file)
-        .transpose()
-        .map_err(InferError::from)?;
-    let depth = match (a.depth.as_deref(), &k) {
-        (Some(d), Some(_)) => Some(DepthImage::open(d, a.depth_scale).map_err(InferError::from)?),
-        (Some(_), None) => return Err(arg("depth", "--depth needs --intrinsics".into())),
-        _ => None,
-    };
+    let (k, depth) = a.frame.load()?;
     let rgb = a
         .rgb
         .as_deref()
