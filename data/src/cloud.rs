@@ -53,10 +53,23 @@ impl RgbdFrame {
     }
 }
 
+/// How depth files are read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DepthOptions {
+    /// Accept an 8-bit PNG, its 0-255 values taken as raw depth units (times the scale). Off by
+    /// default: an 8-bit "depth" image is almost always a visualisation, so it is refused.
+    pub raw_8bit: bool,
+}
+
 impl DepthImage {
     /// Reads a 16-bit PNG (values times `scale` metres, e.g. 0.001 for millimetres) or a float
-    /// `.npy` of shape [H, W] (metres, times `scale`).
+    /// `.npy` of shape [H, W] (metres, times `scale`). 8-bit PNGs are refused.
     pub fn open(path: impl AsRef<Path>, scale: f64) -> Result<Self> {
+        Self::open_with(path, scale, DepthOptions::default())
+    }
+
+    /// [`open`](Self::open) with options (8-bit PNGs as raw values).
+    pub fn open_with(path: impl AsRef<Path>, scale: f64, opts: DepthOptions) -> Result<Self> {
         let path = path.as_ref();
         let is_npy = path
             .extension()
@@ -74,11 +87,12 @@ impl DepthImage {
                 path: path.into(),
                 reason: e.to_string(),
             })?;
-            let d = Self::decode_png(&bytes, scale).map_err(|e| match e {
+            let d = Self::decode_png_with(&bytes, scale, opts).map_err(|e| match e {
                 DataError::Image { reason, .. } => DataError::Image {
                     path: path.into(),
                     reason,
                 },
+                DataError::EightBitDepth { .. } => DataError::EightBitDepth { path: path.into() },
                 other => other,
             })?;
             (d.width, d.height, d.data)
@@ -93,17 +107,35 @@ impl DepthImage {
         })
     }
 
-    /// Decodes a single-channel PNG (16-bit, or 8-bit widened) whose values times `scale` are metres.
+    /// Decodes a single-channel 16-bit PNG whose values times `scale` are metres; 8-bit PNGs are
+    /// refused.
     pub fn decode_png(bytes: &[u8], scale: f64) -> Result<Self> {
+        Self::decode_png_with(bytes, scale, DepthOptions::default())
+    }
+
+    /// [`decode_png`](Self::decode_png) with options. An accepted 8-bit PNG keeps its values
+    /// (0-255, never widened to 16 bits, which would multiply them by 257).
+    pub fn decode_png_with(bytes: &[u8], scale: f64, opts: DepthOptions) -> Result<Self> {
         let err = |reason: String| DataError::Image {
             path: "<depth png>".into(),
             reason,
         };
         let img = ::image::load_from_memory(bytes).map_err(|e| err(e.to_string()))?;
-        let gray = match img {
-            ::image::DynamicImage::ImageLuma16(g) => g,
-            ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA16(_) => {
-                img.to_luma16()
+        let (width, height) = (img.width() as usize, img.height() as usize);
+        let values: Vec<u16> = match img {
+            ::image::DynamicImage::ImageLuma16(g) => g.into_raw(),
+            ::image::DynamicImage::ImageLumaA16(_) => img.to_luma16().into_raw(),
+            ::image::DynamicImage::ImageLuma8(_) | ::image::DynamicImage::ImageLumaA8(_) => {
+                if !opts.raw_8bit {
+                    return Err(DataError::EightBitDepth {
+                        path: "<depth png>".into(),
+                    });
+                }
+                img.to_luma8()
+                    .into_raw()
+                    .into_iter()
+                    .map(u16::from)
+                    .collect()
             }
             other => {
                 return Err(err(format!(
@@ -112,15 +144,13 @@ impl DepthImage {
                 )))
             }
         };
-        let (width, height) = (gray.width() as usize, gray.height() as usize);
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { width, height });
         }
         Ok(Self {
             width,
             height,
-            data: gray
-                .into_raw()
+            data: values
                 .into_iter()
                 .map(|v| (v as f64 * scale) as f32)
                 .collect(),

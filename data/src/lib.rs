@@ -15,7 +15,7 @@ pub mod rng;
 pub mod sample_scene;
 pub mod tokenizer;
 
-pub use cloud::{DepthImage, PointCloud, RgbdFrame};
+pub use cloud::{DepthImage, DepthOptions, PointCloud, RgbdFrame};
 pub use error::DataError;
 pub use geometry::{CameraFromGrasp, GripperGeometry, Intrinsics, Transform, WorldFromCamera};
 pub use image::RgbImage;

@@ -11,7 +11,9 @@ use graspmolmo_data::{
 use graspmolmo_model::GenerationConfig;
 use graspmolmo_weights::hub::{resolve, ModelSource};
 
-use crate::matcher::{check_candidates, match_indexed, CandidateMatch, CloudIndex, MatchOptions};
+use crate::matcher::{
+    check_candidates, match_indexed, CandidateMatch, CloudIndex, MatchOptions, MatchWarning,
+};
 use crate::{InferError, MolmoRunner, PointOut, Result};
 
 /// Longest task accepted, in characters; longer tasks are rejected (not truncated), because a
@@ -40,11 +42,13 @@ impl Default for PredictOptions {
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum Outcome {
-    /// A candidate was chosen: its index, its camera-frame pose (4x4 row-major), and the ranking.
+    /// A candidate was chosen: its index, its camera-frame pose (4x4 row-major), the ranking,
+    /// and the matcher's warnings about implausible inputs (empty when the inputs look right).
     Chosen {
         index: usize,
         pose: [[f64; 4]; 4],
         ranking: Vec<CandidateMatch>,
+        warnings: Vec<MatchWarning>,
     },
     /// The answer holds no usable point (`reason` says why); nothing was chosen.
     NoPoint { raw_text: String, reason: String },
@@ -204,6 +208,7 @@ impl GraspPredictor {
                                 index: m.chosen,
                                 pose,
                                 ranking: m.ranking,
+                                warnings: m.warnings,
                             },
                         )
                     }

@@ -260,3 +260,105 @@ fn match_reproduces_the_reference_choices() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
 }
+
+/// A cloud in millimetres against candidates in metres: `match` still answers (exactly, quickly)
+/// but warns, in its output and its JSON; the fixture's own scene gives no warning.
+#[test]
+fn match_warns_when_the_cloud_is_far_from_every_candidate() {
+    let fx = graspmolmo_tests::grasp_match::Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    let grasps = fx.write_npy(dir.path(), "grasps");
+    std::fs::write(dir.path().join("K.json"), fx.intrinsics_json()).unwrap();
+    let pc = fx.f64s("pc");
+    let mm = dir.path().join("pc_mm.npy");
+    let scaled: Vec<f64> = pc.iter().map(|v| v * 1000.0).collect();
+    std::fs::write(
+        &mm,
+        graspmolmo_data::npy::encode_f64(&mm, &fx.dims("pc"), &scaled).unwrap(),
+    )
+    .unwrap();
+    let metres = fx.write_npy(dir.path(), "pc");
+    let pts = fx.f64s("pred_points_px");
+    let run = |cloud: &Path, json: bool| {
+        let mut c = bin();
+        c.arg("match").arg("--cloud").arg(cloud);
+        c.arg("--intrinsics").arg(dir.path().join("K.json"));
+        c.arg("--grasps").arg(&grasps);
+        c.args(["--point", &format!("{},{}", pts[0], pts[1])]);
+        if json {
+            c.arg("--json");
+        }
+        c.output().unwrap()
+    };
+    for json in [false, true] {
+        let out = run(&mm, json);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert!(
+            err.contains("warning:") && err.contains("different units"),
+            "{err}"
+        );
+        if json {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert_eq!(v["warnings"][0]["kind"], "cloud_far_from_candidates");
+            assert!(v["warnings"][0]["nearest_distance"].as_f64().unwrap() > 0.5);
+        }
+        let out = run(&metres, json);
+        assert!(out.status.success());
+        assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
+        if json {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert_eq!(v["warnings"], serde_json::json!([]));
+        }
+    }
+}
+
+/// An 8-bit PNG given as depth is refused (exit 2, naming the file and what a depth input must
+/// be); `--depth-8bit` reads its values as they are (129 -> 0.129 m at 0.001, not 33 m).
+#[test]
+fn an_8bit_depth_png_is_refused_unless_asked_for() {
+    let fx = graspmolmo_tests::grasp_match::Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    let grasps = fx.write_npy(dir.path(), "grasps");
+    std::fs::write(dir.path().join("K.json"), fx.intrinsics_json()).unwrap();
+    let (h, w) = (fx.dims("depth")[0], fx.dims("depth")[1]);
+    let png = dir.path().join("depth8.png");
+    image::GrayImage::from_pixel(w as u32, h as u32, image::Luma([129u8]))
+        .save(&png)
+        .unwrap();
+    let run = |extra: &[&str]| {
+        bin()
+            .arg("match")
+            .arg("--depth")
+            .arg(&png)
+            .arg("--intrinsics")
+            .arg(dir.path().join("K.json"))
+            .arg("--grasps")
+            .arg(&grasps)
+            .args(["--point", "10,10", "--json"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    for needle in [
+        png.to_str().unwrap(),
+        "8-bit",
+        "16-bit",
+        ".npy",
+        "--depth-8bit",
+    ] {
+        assert!(err.contains(needle), "{needle} not in: {err}");
+    }
+    let out = run(&["--depth-8bit"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let z = v["ranking"][0]["grasp_point"][2].as_f64().unwrap();
+    assert!((z - 0.129).abs() < 1e-6, "depth read as {z} m");
+}

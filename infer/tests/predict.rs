@@ -370,6 +370,9 @@ fn demo_writes_the_overlay() {
         serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap())
             .unwrap();
     let chosen = p["outcome"]["index"].as_u64().expect("a chosen grasp") as usize;
+    // The sample scene is plausible: no warning.
+    assert_eq!(p["outcome"]["warnings"], serde_json::json!([]));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
     let overlay = RgbImage::open(dir.path().join("overlay.png")).unwrap();
     let scene = graspmolmo_data::sample_scene::generate();
     assert_eq!(
@@ -518,5 +521,44 @@ fn bad_inputs_follow_another_fixture_set() {
         out.status.success() && log.contains("1 passed"),
         "{log}\n{}",
         String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A depth in millimetres read as metres (no `--depth-scale`): `predict` answers, and warns that
+/// the cloud and the candidates are probably in different units, in its output and its JSON.
+#[test]
+fn predict_warns_when_the_cloud_is_in_other_units() {
+    let case = pointer_case();
+    let scene = Scene::new();
+    let depth = scene.fx.f64s("depth");
+    let mm = scene.path("depth_mm.npy");
+    let scaled: Vec<f64> = depth.iter().map(|v| v * 1000.0).collect();
+    std::fs::write(
+        &mm,
+        encode_f64(&mm, &scene.fx.dims("depth"), &scaled).unwrap(),
+    )
+    .unwrap();
+    let model = fixture("molmo-tiny-pointer");
+    let out = scene
+        .predict_with(
+            model.to_str().unwrap(),
+            case["task"].as_str().unwrap(),
+            &scene.path("rgb.png"),
+            &mm,
+            &scene.path("grasps.npy"),
+        )
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("warning") && err.contains("--depth-scale"),
+        "{err}"
+    );
+    let p: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(p["outcome"]["status"], "chosen");
+    assert_eq!(
+        p["outcome"]["warnings"][0]["kind"],
+        "cloud_far_from_candidates"
     );
 }

@@ -4,7 +4,7 @@
 
 use graspmolmo_data::geometry::{read_grasps, CameraFromGrasp, GripperGeometry};
 use graspmolmo_data::{DataError, DepthImage, Intrinsics, PointCloud, RgbImage, RgbdFrame};
-use graspmolmo_infer::matcher::{match_grasp, MatchError, MatchOptions};
+use graspmolmo_infer::matcher::{match_grasp, CloudIndex, MatchError, MatchOptions, PointSource};
 use proptest::prelude::*;
 
 /// The reference's `get_grasp_points` + `pred_grasp`, point by point (f64, first index on ties).
@@ -124,10 +124,60 @@ proptest! {
         } else {
             let r = ours.unwrap();
             prop_assert_eq!(r.chosen, want);
+            // A warning only when no candidate touches the cloud.
+            let touching = r.ranking.iter().any(|c| matches!(c.source, PointSource::InVolume { .. }));
+            prop_assert!(r.warnings.is_empty() || !touching);
             // The ranking is sorted and holds every candidate once.
             prop_assert_eq!(r.ranking.len(), grasps.len());
             let d: Vec<f64> = r.ranking.iter().filter_map(|c| c.pixel_distance).collect();
             prop_assert!(d.windows(2).all(|w| w[0] <= w[1]));
+        }
+    }
+}
+
+/// The cloud in other units (x1000, millimetres read as metres) or another frame (100 m away
+/// along one axis) than the candidates: every candidate takes the nearest-point fallback far from
+/// the cloud, the case the shell search alone made unbounded. Still exact.
+fn far_scene() -> impl Strategy<Value = (Vec<[f64; 3]>, Vec<CameraFromGrasp>, [f64; 2])> {
+    (
+        scene(),
+        prop::collection::vec((-0.3f64..0.3, -0.3f64..0.3, 0.3f64..1.2), 0..2000),
+        0usize..4,
+    )
+        .prop_map(|((mut pts, grasps, px), extra, how)| {
+            pts.extend(extra.into_iter().map(|(x, y, z)| [x, y, z]));
+            for p in pts.iter_mut() {
+                match how {
+                    0 => *p = p.map(|v| v * 1000.0),
+                    1 => p[0] += 100.0,
+                    2 => p[2] += 100.0,
+                    _ => p[1] -= 100.0,
+                }
+            }
+            (pts, grasps, px)
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+    #[test]
+    fn far_clouds_match_like_brute_force_and_warn((pts, grasps, px) in far_scene()) {
+        let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();
+        let cloud = PointCloud { points: pts.clone(), pixels: vec![] };
+        let ours = match_grasp(&cloud, &k, &grasps, px, &MatchOptions::default());
+        let want = brute_force(&pts, &k, &grasps, px);
+        if want == usize::MAX {
+            prop_assert!(ours.is_err());
+        } else {
+            let r = ours.unwrap();
+            prop_assert_eq!(r.chosen, want);
+            prop_assert_eq!(r.warnings.len(), 1);
+        }
+        // Every candidate's nearest point, against brute force (the k-d tree and shells both).
+        let index = CloudIndex::build(&cloud).unwrap();
+        for g in &grasps {
+            let palm = g.apply([0.0, 0.0, GripperGeometry::default().palm_depth]);
+            prop_assert_eq!(index.nearest_point(&palm), index.nearest_point_brute_force(&palm));
         }
     }
 }

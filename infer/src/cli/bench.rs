@@ -67,6 +67,9 @@ pub enum BenchCommand {
         height: usize,
         #[arg(long, value_delimiter = ',', default_value = "100,1000,10000")]
         candidates: Vec<usize>,
+        /// Candidates of the two worst cases (the cloud in millimetres, the cloud 100 m away); 0 skips them.
+        #[arg(long, default_value_t = 300)]
+        far_candidates: usize,
         #[arg(long, default_value_t = 5)]
         runs: usize,
         #[arg(long)]
@@ -120,9 +123,17 @@ impl BenchCommand {
                 width,
                 height,
                 candidates,
+                far_candidates,
                 runs,
                 json,
-            } => super::matching::run_bench_match(width, height, &candidates, runs, json),
+            } => super::matching::run_bench_match(
+                width,
+                height,
+                &candidates,
+                far_candidates,
+                runs,
+                json,
+            ),
             BenchCommand::Model {
                 tokenizer,
                 image,

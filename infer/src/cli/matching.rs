@@ -20,6 +20,9 @@ pub struct MatchCmd {
     /// Metres per depth unit (0.001 for millimetre PNGs).
     #[arg(long, default_value_t = 0.001)]
     depth_scale: f64,
+    /// Accept an 8-bit depth PNG, its 0-255 values as raw depth units (refused otherwise).
+    #[arg(long, requires = "depth")]
+    depth_8bit: bool,
     /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
     #[arg(long)]
     intrinsics: PathBuf,
@@ -52,6 +55,7 @@ impl MatchCmd {
             cloud,
             depth,
             depth_scale,
+            depth_8bit,
             intrinsics,
             grasps,
             point,
@@ -61,17 +65,18 @@ impl MatchCmd {
             overlay,
             json,
         } = self;
-        use graspmolmo_data::{
-            geometry::read_grasps, DepthImage, GripperGeometry, Intrinsics, PointCloud,
-        };
+        use graspmolmo_data::{geometry::read_grasps, GripperGeometry, Intrinsics, PointCloud};
         use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
         let k = Intrinsics::from_file(&intrinsics).map_err(InferError::from)?;
         let cloud = match (cloud, depth) {
             (Some(c), _) => PointCloud::from_npy(&c).map_err(InferError::from)?,
-            (None, Some(d)) => DepthImage::open(&d, depth_scale)
-                .map_err(InferError::from)?
-                .to_cloud(&k),
-            (None, None) => unreachable!("clap requires --cloud or --depth"),
+            (None, Some(d)) => super::open_depth(&d, depth_scale, depth_8bit)?.to_cloud(&k),
+            (None, None) => {
+                return Err(super::bad_arg(
+                    "input",
+                    "give --cloud FILE.npy or --depth FILE".into(),
+                ))
+            }
         };
         let candidates = read_grasps(&grasps).map_err(InferError::from)?;
         let gripper = match gripper {
@@ -97,6 +102,9 @@ impl MatchCmd {
             let png = drawn.encode_png().map_err(InferError::from)?;
             graspmolmo_weights::fsutil::write_atomic(&out, &png).map_err(InferError::from)?;
         }
+        for w in &result.warnings {
+            eprintln!("warning: {w}");
+        }
         if json {
             println!("{}", serde_json::to_string(&result)?);
         } else {
@@ -117,20 +125,36 @@ impl MatchCmd {
     }
 }
 
-/// `graspmolmo bench match`: index build and matching on synthetic depth frames.
+/// `graspmolmo bench match`: index build and matching on synthetic depth frames, then the worst
+/// cases of a wrong unit or frame: `far_candidates` candidates against the same cloud in
+/// millimetres, and translated by 100 m (every candidate takes the nearest-point fallback).
 pub fn run_bench_match(
     width: usize,
     height: usize,
     candidates: &[usize],
+    far_candidates: usize,
     runs: usize,
     json: bool,
 ) -> anyhow::Result<u8> {
-    use graspmolmo_infer::matcher::{match_indexed, CloudIndex, MatchOptions};
+    use graspmolmo_infer::matcher::{match_indexed, CloudIndex, MatchOptions, PointSource};
+    let mut cases: Vec<(&str, usize, f64)> =
+        candidates.iter().map(|&k| ("normal", k, 1.0)).collect();
+    if far_candidates > 0 {
+        cases.push(("cloud in mm", far_candidates, 1000.0));
+        cases.push(("cloud 100 m away", far_candidates, -100.0));
+    }
     let mut rows = Vec::new();
-    for &kk in candidates {
-        let (cloud, k, grasps) = bench::synthetic_scene(width, height, kk, 42);
+    for (scene, kk, change) in cases {
+        let (mut cloud, k, grasps) = bench::synthetic_scene(width, height, kk, 42);
+        for p in &mut cloud.points {
+            if change > 0.0 {
+                *p = p.map(|v| v * change);
+            } else {
+                p[0] -= change;
+            }
+        }
         let (mut build, mut matching) = (Vec::new(), Vec::new());
-        let mut fallbacks = 0;
+        let (mut fallbacks, mut warned) = (0, false);
         for _ in 0..runs.max(1) {
             let t = Instant::now();
             let index = CloudIndex::build(&cloud).map_err(InferError::from)?;
@@ -148,35 +172,42 @@ pub fn run_bench_match(
             fallbacks = r
                 .ranking
                 .iter()
-                .filter(|c| {
-                    matches!(
-                        c.source,
-                        graspmolmo_infer::matcher::PointSource::Fallback { .. }
-                    )
-                })
+                .filter(|c| matches!(c.source, PointSource::Fallback { .. }))
                 .count();
+            warned = !r.warnings.is_empty();
         }
         rows.push((
+            scene,
             cloud.len(),
             kk,
             bench::median(&build),
             bench::median(&matching),
             fallbacks,
+            warned,
         ));
     }
     let rss = bench::peak_rss_bytes();
     if json {
-        let v: Vec<_> = rows.iter().map(|(n, k, b, m, f)| serde_json::json!({"points": n, "candidates": k, "build_s": b, "match_s": m, "fallbacks": f})).collect();
+        let v: Vec<_> = rows
+            .iter()
+            .map(|(s, n, k, b, m, f, w)| {
+                serde_json::json!({"scene": s, "points": n, "candidates": k, "build_s": b,
+                    "match_s": m, "fallbacks": f, "warned": w})
+            })
+            .collect();
         println!("{}", serde_json::json!({"cases": v, "peak_rss_bytes": rss}));
     } else {
-        println!("| points | candidates | index build | match | total | fallbacks |");
-        println!("|---|---|---|---|---|---|");
-        for (n, k, b, m, f) in rows {
+        println!(
+            "| scene | points | candidates | index build | match | total | fallbacks | warning |"
+        );
+        println!("|---|---|---|---|---|---|---|---|");
+        for (s, n, k, b, m, f, w) in rows {
             println!(
-                "| {n} | {k} | {:.1} ms | {:.1} ms | {:.1} ms | {f} |",
+                "| {s} | {n} | {k} | {:.1} ms | {:.1} ms | {:.1} ms | {f} | {} |",
                 b * 1e3,
                 m * 1e3,
-                (b + m) * 1e3
+                (b + m) * 1e3,
+                if w { "yes" } else { "no" }
             );
         }
         if let Some(b) = rss {

@@ -50,6 +50,18 @@ pub struct DepthArgs {
     /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
     #[arg(long)]
     pub intrinsics: Option<PathBuf>,
+    /// Accept an 8-bit depth PNG, its 0-255 values as raw depth units (refused otherwise: an
+    /// 8-bit image is almost always a visualisation).
+    #[arg(long)]
+    pub depth_8bit: bool,
+}
+
+/// Reads a depth file (`--depth-8bit` lets an 8-bit PNG through as raw values).
+pub fn open_depth(path: &Path, scale: f64, raw_8bit: bool) -> anyhow::Result<DepthImage> {
+    Ok(
+        DepthImage::open_with(path, scale, graspmolmo_data::DepthOptions { raw_8bit })
+            .map_err(InferError::from)?,
+    )
 }
 
 impl DepthArgs {
@@ -62,9 +74,7 @@ impl DepthArgs {
             .transpose()
             .map_err(InferError::from)?;
         let depth = match (&self.depth, &k) {
-            (Some(d), Some(_)) => {
-                Some(DepthImage::open(d, self.depth_scale).map_err(InferError::from)?)
-            }
+            (Some(d), Some(_)) => Some(open_depth(d, self.depth_scale, self.depth_8bit)?),
             (Some(_), None) => return Err(bad_arg("depth", "--depth needs --intrinsics".into())),
             (None, _) => None,
         };

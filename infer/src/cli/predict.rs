@@ -77,11 +77,11 @@ impl PredictCmd {
             predict,
             proposer,
         } = self;
-        use graspmolmo_data::{DepthImage, Intrinsics};
+        use graspmolmo_data::Intrinsics;
         use graspmolmo_infer::proposer::{FileProposer, GraspConvention, ProposerScene};
         use graspmolmo_infer::GraspProposer;
         let rgb = open_image(&frame.rgb)?;
-        let depth = DepthImage::open(&frame.depth, frame.depth_scale).map_err(InferError::from)?;
+        let depth = super::open_depth(&frame.depth, frame.depth_scale, frame.depth_8bit)?;
         let k = Intrinsics::from_file(&frame.intrinsics).map_err(InferError::from)?;
         let candidates = match &grasps {
             Some(g) => {
@@ -214,6 +214,9 @@ pub struct FrameArgs {
     /// {"fx","fy","cx","cy"} or {"K": 3x3} JSON.
     #[arg(long)]
     intrinsics: PathBuf,
+    /// Accept an 8-bit depth PNG, its 0-255 values as raw depth units (refused otherwise).
+    #[arg(long)]
+    depth_8bit: bool,
 }
 
 #[derive(clap::Args)]
@@ -392,6 +395,13 @@ fn predict_and_report(
                 &drawn.encode_png().map_err(InferError::from)?,
             )
             .map_err(InferError::from)?;
+        }
+    }
+    for p in &preds {
+        if let Outcome::Chosen { warnings, .. } = &p.outcome {
+            for w in warnings {
+                eprintln!("warning ({}): {w}", p.task);
+            }
         }
     }
     if args.json {
