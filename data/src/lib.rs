@@ -4,7 +4,9 @@
 
 pub mod cloud;
 pub mod error;
+pub mod fsutil;
 pub mod geometry;
+pub mod grasp_points;
 pub mod hand;
 pub mod image;
 pub mod npy;

@@ -54,3 +54,9 @@ impl From<crate::proposer::ProposeError> for InferError {
         InferError::Propose(Box::new(e))
     }
 }
+
+impl From<graspmolmo_data::grasp_points::CloudError> for InferError {
+    fn from(e: graspmolmo_data::grasp_points::CloudError) -> Self {
+        InferError::Match(e.into())
+    }
+}

@@ -1,54 +1,17 @@
-//! Atomic file writes: data goes to a temporary file beside the target, is synced, then renamed,
-//! so a reader never sees a half-written file and a killed writer leaves the old one intact.
-//! Downloads stream the same way, with a progress bar and an optional sha256 check.
+//! Atomic file writes (the implementation is `graspmolmo_data::fsutil`; here with the weights'
+//! error type) and downloads streamed the same way, with a progress bar and a sha256 check.
 
 use std::io::Write;
 use std::path::Path;
 
 use crate::{Result, WeightsError};
 
-/// A temporary file name in `path`'s folder (which must exist), unique per process and call so
-/// that concurrent writers of one target never share it.
-fn temp_beside(path: &Path) -> Result<std::path::PathBuf> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    if !dir.is_dir() {
-        return Err(WeightsError::Io {
-            path: path.to_path_buf(),
-            source: std::io::Error::new(
-                std::io::ErrorKind::NotFound,
-                format!("folder {} does not exist", dir.display()),
-            ),
-        });
-    }
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    Ok(dir.join(format!(".{name}.{}.{n}.tmp", std::process::id())))
-}
-
 /// Writes `bytes` to `path` atomically (temp file in the same folder + fsync + rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |source| WeightsError::Io {
+    graspmolmo_data::fsutil::write_atomic(path, bytes).map_err(|source| WeightsError::Io {
         path: path.to_path_buf(),
         source,
-    };
-    let tmp = temp_beside(path)?;
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+    })
 }
 
 /// Streams `reader` into `path` atomically, with a progress bar on stderr labelled `label`
@@ -66,7 +29,7 @@ pub fn download_to(
         path: path.to_path_buf(),
         source,
     };
-    let tmp = temp_beside(path)?;
+    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(io)?;
     let bar = indicatif::ProgressBar::new(len.unwrap_or(0));
     bar.set_style(
         indicatif::ProgressStyle::with_template(
