@@ -175,6 +175,20 @@ impl DepthImage {
 }
 
 impl PointCloud {
+    /// The cloud with every coordinate rounded to f32, as the reference's `get_grasp_points`
+    /// casts it (`.float()`) before matching: grasp points taken from it equal the reference's
+    /// to the last bit.
+    pub fn rounded_to_f32(&self) -> PointCloud {
+        PointCloud {
+            points: self
+                .points
+                .iter()
+                .map(|p| p.map(|v| v as f32 as f64))
+                .collect(),
+            pixels: self.pixels.clone(),
+        }
+    }
+
     /// Reads an [N, 3] or [H, W, 3] `.npy` (camera frame, metres); H x W x 3 clouds are flattened.
     pub fn from_npy(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();

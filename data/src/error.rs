@@ -37,6 +37,8 @@ pub enum DataError {
     Npy { path: PathBuf, reason: String },
     #[error("depth image {path} is an 8-bit PNG, which is almost always a visualisation, not a measurement (its 0-255 values would be read as depth units); a depth input must be a single-channel 16-bit PNG (values times --depth-scale, e.g. millimetres with 0.001) or an [H, W] float .npy; to read the 8-bit values as raw depth units anyway, pass --depth-8bit")]
     EightBitDepth { path: PathBuf },
+    #[error("{path}: {reason}")]
+    Dataset { path: PathBuf, reason: String },
     #[error("preprocessor config {path}: {reason}")]
     ProcessorConfig { path: PathBuf, reason: String },
 }

@@ -41,3 +41,23 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     }
     result
 }
+
+/// graspmolmo's own cache: `$GRASPMOLMO_CACHE`, else `$XDG_CACHE_HOME/graspmolmo`, else
+/// `~/.cache/graspmolmo`.
+pub fn cache_root() -> PathBuf {
+    let var = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    if let Some(p) = var("GRASPMOLMO_CACHE") {
+        return p;
+    }
+    if let Some(p) = var("XDG_CACHE_HOME") {
+        return p.join("graspmolmo");
+    }
+    var("HOME")
+        .unwrap_or_else(|| PathBuf::from("."))
+        .join(".cache")
+        .join("graspmolmo")
+}

@@ -291,12 +291,22 @@ impl Intrinsics {
     /// `p = d * K^-1 (u, v, 1)`: `(u, v, 1) * d` in f32, then the triangular solve in f64 as
     /// LAPACK does it for this K (the reference's `np.linalg.solve`).
     pub fn back_project(&self, u: f64, v: f64, depth: f32) -> [f64; 3] {
-        let k = &self.k;
-        let b = [
+        self.solve([
             (u as f32 * depth) as f64,
             (v as f32 * depth) as f64,
             depth as f64,
-        ];
+        ])
+    }
+
+    /// [`back_project`](Self::back_project) of an f64 depth, with the products in f64 (the
+    /// reference's float64 depth maps).
+    pub fn back_project_f64(&self, u: f64, v: f64, depth: f64) -> [f64; 3] {
+        self.solve([u * depth, v * depth, depth])
+    }
+
+    /// `K^-1 b` by the triangular solve.
+    fn solve(&self, b: [f64; 3]) -> [f64; 3] {
+        let k = &self.k;
         let z = b[2] / k[2][2];
         let y = (b[1] - z * k[1][2]) / k[1][1];
         let x = (b[0] - z * k[0][2] - y * k[0][1]) / k[0][0];

@@ -3,6 +3,7 @@
 //! token layout), and the point syntax of Molmo/GraspMolmo answers.
 
 pub mod cloud;
+pub mod datasets;
 pub mod error;
 pub mod fsutil;
 pub mod geometry;

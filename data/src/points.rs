@@ -301,11 +301,23 @@ pub fn format_points(points: &[Point], alt: &str, text: &str) -> String {
     format!("<points {} alt=\"{alt}\">{text}</points>", attrs.join(" "))
 }
 
+/// The alt text (and element text) of GraspMolmo's grasp points.
+pub const GRASP_POINT_ALT: &str = "Where to grasp the object";
+
+/// A grasp point as GraspMolmo's packaging scripts write it: `%.1f` of each coordinate (correctly
+/// rounded from the exact value; no pre-rounding, unlike Molmo's `points_to_text`).
+pub fn point_xml(point: Point) -> String {
+    format!(
+        "<point x=\"{:.1}\" y=\"{:.1}\" alt=\"{GRASP_POINT_ALT}\">{GRASP_POINT_ALT}</point>",
+        point.x, point.y
+    )
+}
+
 /// GraspMolmo's training target: the task, the grasp description, a blank line and the point.
 pub fn graspmolmo_target(task: &str, description: &str, point: Point) -> String {
     format!(
         "In order to accomplish the task \"{task}\", the optimal grasp is described as follows: \"{description}\".\n\n{}",
-        format_points(&[point], "Where to grasp the object", "Where to grasp the object")
+        point_xml(point)
     )
 }
 

@@ -58,7 +58,7 @@ impl ProcessorConfig {
         let ok = h == w
             && p > 0
             && h % p == 0
-            && (h / p) % 2 == 0
+            && (h / p).is_multiple_of(2)
             && self.image_token_length_h == h / p / 2
             && self.image_token_length_w == w / p / 2
             && self.overlap_margins.iter().all(|m| m % 2 == 0)

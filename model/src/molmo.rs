@@ -240,8 +240,10 @@ impl Config {
         }
         if self.num_attention_heads == 0
             || self.num_key_value_heads == 0
-            || self.hidden_size % self.num_attention_heads != 0
-            || self.num_attention_heads % self.num_key_value_heads != 0
+            || !self.hidden_size.is_multiple_of(self.num_attention_heads)
+            || !self
+                .num_attention_heads
+                .is_multiple_of(self.num_key_value_heads)
         {
             return unsupported(
                 "num_attention_heads",
@@ -252,14 +254,14 @@ impl Config {
                 "hidden_size must split into heads and heads into KV groups",
             );
         }
-        if self.head_dim() % 2 != 0 {
+        if !self.head_dim().is_multiple_of(2) {
             return unsupported(
                 "hidden_size",
                 self.hidden_size.to_string(),
                 "RoPE needs an even head_dim",
             );
         }
-        if self.intermediate_size % 2 != 0 {
+        if !self.intermediate_size.is_multiple_of(2) {
             return unsupported(
                 "intermediate_size",
                 self.intermediate_size.to_string(),
@@ -269,8 +271,10 @@ impl Config {
         let v = &self.vision;
         if v.image_num_heads == 0
             || v.image_num_key_value_heads == 0
-            || v.image_num_heads % v.image_num_key_value_heads != 0
-            || v.image_default_input_size[0] % v.image_patch_size != 0
+            || !v
+                .image_num_heads
+                .is_multiple_of(v.image_num_key_value_heads)
+            || !v.image_default_input_size[0].is_multiple_of(v.image_patch_size)
             || v.image_num_pos != v.patches_per_crop() + 1
         {
             return unsupported(

@@ -303,7 +303,7 @@ impl Run {
             let step_s = t.elapsed().as_secs_f64();
             self.tokens_seen += tokens as f64;
             let eval = match &self.cfg.eval {
-                Some(e) if self.step() % e.every == 0 || self.step() == end => {
+                Some(e) if self.step().is_multiple_of(e.every) || self.step() == end => {
                     let acc = self.evaluate(e)?;
                     summary.eval_point_accuracy.push((self.step(), acc));
                     Some(acc)
@@ -337,7 +337,7 @@ impl Run {
                     path: metrics_path.clone(),
                     source,
                 })?;
-            if self.step() % self.cfg.run.checkpoint_every == 0 || self.step() == end {
+            if self.step().is_multiple_of(self.cfg.run.checkpoint_every) || self.step() == end {
                 summary.last_checkpoint = Some(self.save_checkpoint()?);
             }
         }

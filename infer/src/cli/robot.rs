@@ -382,7 +382,7 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
                         if let Err(e) = l.joints(t, s) {
                             err = Some(e);
                         }
-                        if tick % 10 == 0 {
+                        if tick.is_multiple_of(10) {
                             let _ = l.transform(t, "base", "tcp", &fr3.tcp(&s.joints));
                         }
                     }

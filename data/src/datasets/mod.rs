@@ -1,0 +1,48 @@
+//! Readers of the paper's datasets, as the reference builds samples from them
+//! (`design/graspmolmo-pipeline.md` §3.7-§3.13, §4): [`prism`] (the allenai/PRISM Hugging Face
+//! layout, scenes read straight out of the tar shards) and [`taskgrasp`] (TaskGrasp-Image). Each
+//! yields evaluation samples (frame, cloud, candidates, label) and training examples (image,
+//! prompt, target). Nothing is loaded whole: a sample reads only its scene and view.
+
+pub mod prism;
+pub mod tar_index;
+pub mod taskgrasp;
+
+use std::path::PathBuf;
+
+/// The prompt prefix of every GraspMolmo sample (§3.10).
+pub const PROMPT_PREFIX: &str = "Point to the grasp that would accomplish the following task: ";
+
+/// Why one sample cannot be built; an evaluation counts it as incorrect and goes on.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SampleError {
+    #[error("scene {scene_path} is in no tar of the dataset")]
+    MissingScene { scene_path: String },
+    #[error("{path}: not a readable HDF5 scene: {reason}")]
+    CorruptHdf5 { path: String, reason: String },
+    #[error("{path}: the scene has no {what}")]
+    Missing { path: String, what: String },
+    #[error("{path}: {reason}")]
+    BadView { path: String, reason: String },
+    #[error("{path}: cannot read {what}: {reason}")]
+    Io {
+        path: PathBuf,
+        what: String,
+        reason: String,
+    },
+}
+
+impl SampleError {
+    /// The short reason code that results files and summaries use.
+    pub fn code(&self) -> &'static str {
+        match self {
+            SampleError::MissingScene { .. } => "missing_scene",
+            SampleError::CorruptHdf5 { .. } => "corrupt_hdf5",
+            SampleError::Missing { what, .. } if what.starts_with("obs") => "missing_obs",
+            SampleError::Missing { what, .. } if what.starts_with("view") => "missing_view",
+            SampleError::Missing { .. } => "missing_data",
+            SampleError::BadView { .. } => "bad_view",
+            SampleError::Io { .. } => "io_error",
+        }
+    }
+}
