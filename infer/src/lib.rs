@@ -1,9 +1,11 @@
 //! The GraspMolmo inference side: turning processor outputs into model inputs, running Molmo on an
-//! image and a prompt, proposing candidate grasps (Contact-GraspNet or a file), and the `graspmolmo` command-line tool (see `main.rs`).
+//! image and a prompt, proposing candidate grasps (Contact-GraspNet or a file), the paper's
+//! benchmarks (`eval`), and the `graspmolmo` command-line tool (see `main.rs`).
 
 pub mod bench;
 pub mod draw;
 pub mod error;
+pub mod eval;
 pub mod inputs;
 pub mod matcher;
 pub mod predictor;

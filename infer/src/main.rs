@@ -64,6 +64,12 @@ enum Command {
     /// Benchmarks, printed as tables.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
+    /// The paper's benchmarks: PRISM-Test and TaskGrasp-Image top-1, for a model or a baseline.
+    #[command(
+        subcommand,
+        after_help = "Writes results.jsonl (one line per sample, appended as each finishes), summary.json and chart.png into --out. A failing sample is counted incorrect with its reason; the run goes on. --resume continues a killed run. Exit codes: 0 done, 1 failure, 2 bad input."
+    )]
+    Eval(cli::eval::EvalCommand),
 }
 
 fn init_logging(verbose: u8) {
@@ -93,6 +99,7 @@ fn run(command: Command) -> anyhow::Result<u8> {
         Command::SampleScene(c) => c.run(),
         Command::Match(c) => c.run(),
         Command::Bench(c) => c.run(),
+        Command::Eval(c) => c.run(),
     }
 }
 

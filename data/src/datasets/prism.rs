@@ -357,10 +357,17 @@ impl PrismScene {
     }
 
     fn read_view(&self, view_id: &str) -> std::result::Result<PrismView, SampleError> {
-        let group = self.file.group(view_id).map_err(|_| SampleError::Missing {
-            path: self.label.clone(),
-            what: view_id.to_string(),
-        })?;
+        // Listing the root tells a corrupt file (it fails) from a missing view.
+        if !self.view_ids()?.iter().any(|v| v == view_id) {
+            return Err(SampleError::Missing {
+                path: self.label.clone(),
+                what: view_id.to_string(),
+            });
+        }
+        let group = self
+            .file
+            .group(view_id)
+            .map_err(|e| self.corrupt(format!("{view_id}: {e}")))?;
         let p = |name: &str| format!("{view_id}/{name}");
         let (rgb_d, shape) = self.shaped(&p("rgb"), &[None, None, Some(3)])?;
         let (h, w) = (shape[0] as usize, shape[1] as usize);

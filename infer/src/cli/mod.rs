@@ -9,6 +9,7 @@ use graspmolmo_data::{DepthImage, Intrinsics, RgbImage};
 use graspmolmo_infer::InferError;
 
 pub mod bench;
+pub mod eval;
 pub mod generate;
 pub mod inputs;
 pub mod matching;
