@@ -69,7 +69,9 @@ pub struct DataConfig {
 #[serde(deny_unknown_fields)]
 pub struct SourceConfig {
     pub name: String,
-    /// `jsonl` (GraspMolmo's packaged samples, `path`) or `synthetic-pointing`.
+    /// `jsonl` (GraspMolmo's packaged samples, `path`), `prism` (the allenai/PRISM folder,
+    /// `path`, `split`, `cot`), `taskgrasp-image` (the TaskGrasp-Image folder, `path`, `split`
+    /// mode, `fold`, `all_positives`) or `synthetic-pointing`.
     pub kind: String,
     /// Share of the mixture (normalised over all sources).
     pub weight: f64,
@@ -97,6 +99,18 @@ pub struct SourceConfig {
     /// the answer's colour and kind then come from the image.
     #[serde(default)]
     pub anonymous: bool,
+    /// prism: `train` (default) or `test`; taskgrasp-image: the split mode, `t` (default), `o`, `i`.
+    #[serde(default)]
+    pub split: Option<String>,
+    /// taskgrasp-image: the fold (default 0).
+    #[serde(default)]
+    pub fold: Option<u32>,
+    /// prism: targets with the chain of thought (default true, as GraspMolmo trained).
+    #[serde(default)]
+    pub cot: Option<bool>,
+    /// taskgrasp-image: one example per positive grasp instead of the reference's last positive.
+    #[serde(default)]
+    pub all_positives: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -311,6 +325,31 @@ impl RunConfig {
                     }
                     None => return bad(format!("data source {:?} (jsonl) needs a path", s.name)),
                 },
+                "prism" | "taskgrasp-image" => {
+                    let Some(p) = &s.path else {
+                        return bad(format!("data source {:?} ({}) needs a path", s.name, s.kind));
+                    };
+                    if !p.is_dir() {
+                        return bad(format!(
+                            "data source {:?}: {} is not a folder",
+                            s.name,
+                            p.display()
+                        ));
+                    }
+                    let split_ok = match (s.kind.as_str(), s.split.as_deref()) {
+                        (_, None) => true,
+                        ("prism", Some(v)) => matches!(v, "train" | "test"),
+                        (_, Some(v)) => matches!(v, "t" | "o" | "i"),
+                    };
+                    if !split_ok {
+                        return bad(format!(
+                            "data source {:?}: split {:?} is not {}",
+                            s.name,
+                            s.split.as_deref().unwrap_or(""),
+                            if s.kind == "prism" { "train or test" } else { "t, o or i" }
+                        ));
+                    }
+                }
                 "synthetic-pointing" => {
                     if s.count.unwrap_or(0) == 0 {
                         return bad(format!("data source {:?}: count must be > 0", s.name));
@@ -325,7 +364,7 @@ impl RunConfig {
                 }
                 k => {
                     return bad(format!(
-                        "data source {:?}: unknown kind {k:?} (jsonl, synthetic-pointing)",
+                        "data source {:?}: unknown kind {k:?} (jsonl, prism, taskgrasp-image, synthetic-pointing)",
                         s.name
                     ))
                 }

@@ -1,15 +1,18 @@
 //! The trainer: fine-tuning Molmo on a weighted mixture of pointing data with the loss, parameter
 //! groups, clipping, schedule and AdamW of the original Molmo training code; checkpoints in the
 //! Hugging Face layout with the optimizer, scheduler, sampler and RNG state beside them, so a run
-//! resumes bit for bit; and a synthetic pointing dataset for showing that training learns.
+//! resumes bit for bit; the paper's datasets as sources (PRISM, TaskGrasp-Image); and a synthetic
+//! pointing dataset for showing that training learns.
 
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 mod error;
+pub mod inspect;
 pub mod optim;
 pub mod run;
+pub mod sources;
 pub mod synthetic;
 pub mod trainer;
 

@@ -21,10 +21,13 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
     about = "Fine-tune Molmo / GraspMolmo on a weighted data mixture (loss, groups, AdamW and schedule of the original).",
     after_help = "Writes <run.out>/checkpoints/step-NNNNNN/ (Hugging Face layout: loads in `graspmolmo predict --model`), <run.out>/metrics.jsonl (one JSON object per step) and <run.out>/config.toml.\nExit codes: 0 done, 1 failure, 2 bad config or input, 4 non-finite loss (the last good checkpoint is kept)."
 )]
+#[command(args_conflicts_with_subcommands = true)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Sub>,
     /// Run config (TOML); see train/examples/*.toml.
-    #[arg(long)]
-    config: PathBuf,
+    #[arg(long, required = true)]
+    config: Option<PathBuf>,
     /// Continue from a checkpoint folder, or from the newest complete checkpoint of a run folder.
     #[arg(long)]
     resume: Option<PathBuf>,
@@ -42,8 +45,57 @@ struct Cli {
     verbose: u8,
 }
 
+#[derive(clap::Subcommand)]
+enum Sub {
+    /// Print the first examples of the run's mixture in sampling order (no model is loaded):
+    /// source, prompt, target, image size and the sha256 of the decoded RGB bytes.
+    Inspect {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        count: usize,
+        /// One JSON object per line.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn inspect(config: &std::path::Path, count: usize, json: bool) -> anyhow::Result<()> {
+    let cfg = RunConfig::from_file(config)?;
+    for row in graspmolmo_train::inspect::inspect(&cfg, count)? {
+        if json {
+            println!("{}", serde_json::to_string(&row)?);
+            continue;
+        }
+        println!("#{} {}[{}]", row.draw, row.source, row.index);
+        match &row.error {
+            Some(e) => println!("  error: {e}"),
+            None => {
+                println!(
+                    "  image {}x{} sha256 {}",
+                    row.width, row.height, row.rgb_sha256
+                );
+                println!("  prompt: {}", row.prompt);
+                println!("  target: {}", row.target.replace('\n', "\\n"));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn run(cli: &Cli) -> anyhow::Result<()> {
-    let cfg = RunConfig::from_file(&cli.config)?;
+    if let Some(Sub::Inspect {
+        config,
+        count,
+        json,
+    }) = &cli.command
+    {
+        return inspect(config, *count, *json);
+    }
+    let Some(config) = &cli.config else {
+        anyhow::bail!("--config is required");
+    };
+    let cfg = RunConfig::from_file(config)?;
     let device = graspmolmo_model::default_device();
     let mut run = Run::new(cfg, cli.resume.as_deref(), &device)?;
     let summary = run.train(cli.max_steps, !cli.quiet)?;

@@ -16,9 +16,11 @@ use crate::checkpoint::{self, TrainerState};
 use crate::config::{EvalConfig, RunConfig};
 use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
 use crate::optim::{Optimizer, Schedule};
+use crate::sources::{PrismSource, TaskGraspSource};
 use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::trainer::{train_step, StepReport, TrainModel};
 use crate::{Result, TrainError};
+use graspmolmo_data::datasets::prism::Split;
 
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, Serialize)]
@@ -57,7 +59,8 @@ pub struct Run {
     device: Device,
 }
 
-fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
+/// The configured sources, in config order.
+pub fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
     cfg.data
         .sources
         .iter()
@@ -69,6 +72,25 @@ fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                         .as_ref()
                         .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
                     Box::new(JsonlDataset::open(&s.name, p)?)
+                }
+                "prism" | "taskgrasp-image" => {
+                    let p = s
+                        .path
+                        .as_ref()
+                        .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
+                    if s.kind == "prism" {
+                        let split = Split::parse(s.split.as_deref().unwrap_or("train"))
+                            .ok_or_else(|| TrainError::Config(format!("{}: bad split", s.name)))?;
+                        Box::new(PrismSource::open(&s.name, p, split, s.cot.unwrap_or(true))?)
+                    } else {
+                        Box::new(TaskGraspSource::open(
+                            &s.name,
+                            p,
+                            s.split.as_deref().unwrap_or("t"),
+                            s.fold.unwrap_or(0),
+                            s.all_positives,
+                        )?)
+                    }
                 }
                 _ => {
                     let (w, h) = s.image_size.unwrap_or((96, 72));

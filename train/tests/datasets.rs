@@ -1,0 +1,174 @@
+//! The PRISM and TaskGrasp-Image sources: `graspmolmo-train inspect` shows, in sampling order,
+//! the prompts and targets the fixture index gives for those samples, the images' sizes and the
+//! sha256 of their decoded bytes; a short run on both sources trains and checkpoints.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use graspmolmo_tests::{fixture, read_json};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
+    }
+}
+
+fn config(dir: &Path, data: &Path) -> PathBuf {
+    let text = format!(
+        r#"
+[model]
+base = "{base}"
+
+[data]
+seed = 5
+sources = [
+  {{ name = "prism", kind = "prism", weight = 1.0, path = "{prism}", split = "train" }},
+  {{ name = "tg", kind = "taskgrasp-image", weight = 1.0, path = "{tg}", split = "t", fold = 0 }},
+]
+
+[optim]
+warmup_steps = 1
+
+[run]
+out = "{out}"
+max_steps = 2
+batch_size = 1
+checkpoint_every = 2
+"#,
+        base = fixture("molmo-tiny").display(),
+        prism = data.join("prism").display(),
+        tg = data.join("taskgrasp-image").display(),
+        out = dir.join("out").display(),
+    );
+    let p = dir.join("run.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+#[test]
+fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
+    let idx = read_json("datasets/datasets.json");
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("datasets");
+    copy_dir(&fixture("datasets"), &data);
+    let cfg = config(dir.path(), &data);
+    let o = bin()
+        .args(["inspect", "--count", "24", "--json", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 24);
+    // The index's samples, by prompt + target.
+    let mut prism: HashMap<(String, String), &serde_json::Value> = HashMap::new();
+    for r in idx["prism"]["train_rows"].as_array().unwrap() {
+        prism.insert(
+            (
+                r["prompt"].as_str().unwrap().into(),
+                r["target_cot"].as_str().unwrap().into(),
+            ),
+            r,
+        );
+    }
+    let mut tg: HashMap<(String, String), &serde_json::Value> = HashMap::new();
+    for e in idx["taskgrasp_image"]["training_examples"]
+        .as_array()
+        .unwrap()
+    {
+        tg.insert(
+            (
+                e["prompt"].as_str().unwrap().into(),
+                e["target"].as_str().unwrap().into(),
+            ),
+            e,
+        );
+    }
+    let mut seen = [0, 0];
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["draw"].as_u64().unwrap() as usize, i);
+        assert!(r["error"].is_null(), "{r}");
+        let key = (
+            r["prompt"].as_str().unwrap().to_string(),
+            r["target"].as_str().unwrap().to_string(),
+        );
+        match r["source"].as_str().unwrap() {
+            "prism" => {
+                let w = prism
+                    .get(&key)
+                    .unwrap_or_else(|| panic!("not a PRISM train sample: {r}"));
+                assert_eq!(r["width"], w["width"]);
+                assert_eq!(r["height"], w["height"]);
+                // The decoded bytes are the view's RGB, as the reader gives it.
+                let p = graspmolmo_data::datasets::prism::Prism::open(&data.join("prism")).unwrap();
+                let view = p
+                    .scene(w["scene_path"].as_str().unwrap())
+                    .unwrap()
+                    .view(w["view_id"].as_str().unwrap())
+                    .unwrap();
+                assert_eq!(
+                    r["rgb_sha256"].as_str().unwrap(),
+                    sha256_hex(&view.rgb.data)
+                );
+                seen[0] += 1;
+            }
+            "tg" => {
+                let w = tg
+                    .get(&key)
+                    .unwrap_or_else(|| panic!("not a TaskGrasp-Image sample: {r}"));
+                let png = data
+                    .join("taskgrasp-image/scans")
+                    .join(w["object_id"].as_str().unwrap())
+                    .join(format!("{}_color.png", w["view_id"].as_str().unwrap()));
+                let img = graspmolmo_data::RgbImage::open(&png).unwrap();
+                assert_eq!(r["width"].as_u64().unwrap() as usize, img.width);
+                assert_eq!(r["rgb_sha256"].as_str().unwrap(), sha256_hex(&img.data));
+                seen[1] += 1;
+            }
+            other => panic!("unknown source {other}"),
+        }
+    }
+    assert!(seen[0] > 0 && seen[1] > 0, "both sources drawn: {seen:?}");
+    // The same order again (the sampler is seeded).
+    let again = bin()
+        .args(["inspect", "--count", "24", "--json", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(again.stdout, o.stdout);
+    // Two steps on the two sources; the checkpoint is written.
+    let o = bin()
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--quiet", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s["steps"], 2);
+    assert_eq!(s["skipped_examples"], 0);
+    assert!(s["last_checkpoint"].as_str().is_some());
+}
