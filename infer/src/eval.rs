@@ -17,6 +17,7 @@ use graspmolmo_data::rng::SplitMix64;
 use graspmolmo_data::{CameraFromGrasp, Intrinsics, PointCloud, RgbImage};
 use serde::{Deserialize, Serialize};
 
+use crate::matcher::{match_indexed, CloudIndex, MatchOptions};
 use crate::{FrameRef, GraspPredictor, InferError, Outcome, Result};
 
 /// Who picks the grasp.
@@ -29,6 +30,10 @@ pub enum Chooser<'a> {
     },
     /// A candidate drawn uniformly, seeded per sample (so a resumed run draws the same).
     Random { seed: u64 },
+    /// A perfect pointer: the label's own grasp point (PRISM: the obs's `grasp_point_px`;
+    /// TaskGrasp-Image: the smallest positive's grasp point against the scene cloud), matched.
+    /// It bounds what pointing can reach and times the data path without a model.
+    Oracle,
 }
 
 impl Chooser<'_> {
@@ -36,6 +41,7 @@ impl Chooser<'_> {
         match self {
             Chooser::Model { name, .. } => name.clone(),
             Chooser::Random { seed } => format!("random (seed {seed})"),
+            Chooser::Oracle => "oracle (the label's grasp point)".into(),
         }
     }
 }
@@ -58,11 +64,19 @@ impl Answer {
     }
 }
 
+/// One task of a frame: its sample key (seeds the random baseline), its text, and the pixel the
+/// oracle points at.
+struct Task {
+    key: String,
+    text: String,
+    oracle: Option<[f64; 2]>,
+}
+
 /// Several tasks about one frame, answered with one vision encoding (`predict_many`).
 fn answer_tasks(
     chooser: &Chooser<'_>,
     frame: (&RgbImage, &PointCloud, &Intrinsics),
-    tasks: &[(String, String)],
+    tasks: &[Task],
     candidates: &[CameraFromGrasp],
 ) -> Vec<Answer> {
     if candidates.is_empty() {
@@ -72,10 +86,41 @@ fn answer_tasks(
             .collect();
     }
     match chooser {
+        Chooser::Oracle => {
+            let index = match CloudIndex::build(frame.1) {
+                Ok(i) => i,
+                Err(e) => {
+                    return tasks
+                        .iter()
+                        .map(|_| Answer::failed(format!("match_error: {e}")))
+                        .collect()
+                }
+            };
+            tasks
+                .iter()
+                .map(|t| match t.oracle {
+                    None => Answer::failed("no_point: the sample has no label point"),
+                    Some(px) => match match_indexed(
+                        &index,
+                        frame.2,
+                        candidates,
+                        px,
+                        &MatchOptions::default(),
+                    ) {
+                        Ok(m) => Answer {
+                            point: Some(px),
+                            chosen: Some(m.chosen),
+                            error: None,
+                        },
+                        Err(e) => Answer::failed(format!("match_error: {e}")),
+                    },
+                })
+                .collect()
+        }
         Chooser::Random { seed } => tasks
             .iter()
-            .map(|(key, _)| {
-                let mut rng = SplitMix64(*seed ^ fnv1a(key));
+            .map(|t| {
+                let mut rng = SplitMix64(*seed ^ fnv1a(&t.key));
                 Answer {
                     point: None,
                     chosen: Some(rng.below(candidates.len())),
@@ -84,7 +129,7 @@ fn answer_tasks(
             })
             .collect(),
         Chooser::Model { predictor: p, .. } => {
-            let texts: Vec<&str> = tasks.iter().map(|(_, t)| t.as_str()).collect();
+            let texts: Vec<&str> = tasks.iter().map(|t| t.text.as_str()).collect();
             let frame = FrameRef {
                 rgb: frame.0,
                 cloud: frame.1,
@@ -484,9 +529,13 @@ pub fn run_prism(
                         }
                     }
                 }
-                let tasks: Vec<(String, String)> = asked
+                let tasks: Vec<Task> = asked
                     .iter()
-                    .map(|&(k, _)| (format!("prism/{}", group[k].row), group[k].task.clone()))
+                    .map(|&(k, label)| Task {
+                        key: format!("prism/{}", group[k].row),
+                        text: group[k].task.clone(),
+                        oracle: Some(view.obs[label].grasp_point_px),
+                    })
                     .collect();
                 let answers = if tasks.is_empty() {
                     vec![]
@@ -621,9 +670,21 @@ pub fn run_taskgrasp(
                 .collect(),
             Ok(view) => {
                 let cloud = view.cloud();
-                let tasks: Vec<(String, String)> = group
+                let oracle = |t: &EvalTriple| -> Option<[f64; 2]> {
+                    let g = view.grasps.get(*t.positives.first()?)?;
+                    let index = CloudIndex::build(&cloud).ok()?;
+                    let gp = index.grasp_point(g, &MatchOptions::default().gripper);
+                    view.intrinsics.project(gp.point, crate::matcher::MIN_Z)
+                };
+                let tasks: Vec<Task> = group
                     .iter()
-                    .map(|t| (format!("taskgrasp/{}", triple_key(t)), t.task_text.clone()))
+                    .map(|t| Task {
+                        key: format!("taskgrasp/{}", triple_key(t)),
+                        text: t.task_text.clone(),
+                        oracle: matches!(chooser, Chooser::Oracle)
+                            .then(|| oracle(t))
+                            .flatten(),
+                    })
                     .collect();
                 answer_tasks(
                     chooser,

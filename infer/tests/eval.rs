@@ -286,6 +286,33 @@ fn the_random_baseline_draws_from_the_candidates_and_reports_the_analytic_expect
     }
 }
 
+/// Pointing exactly at each label's grasp point selects the label wherever the index says so.
+#[test]
+fn the_oracle_reaches_the_index_oracle_accuracy() {
+    let idx = read_json("datasets/datasets.json");
+    let (_tmp, root) = datasets();
+    for (bench, sub, want) in [
+        (
+            "prism",
+            "prism",
+            &idx["prism"]["test_summary"]["label_px_oracle_correct"],
+        ),
+        (
+            "taskgrasp-image",
+            "taskgrasp-image",
+            &idx["taskgrasp_image"]["eval_summary"]["oracle_correct"],
+        ),
+    ] {
+        let out = root.parent().unwrap().join(format!("out-oracle-{bench}"));
+        run_ok(eval(
+            &[bench, "--baseline", "oracle"],
+            &root.join(sub),
+            &out,
+        ));
+        assert_eq!(&summary(&out)["correct"], want, "{bench}");
+    }
+}
+
 #[test]
 fn a_killed_run_resumes_to_the_same_summary() {
     let (_tmp, root) = datasets();

@@ -313,13 +313,7 @@ fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_chec
         kind: "jsonl".into(),
         weight: 1.0,
         path: Some(dir.path().join("data.jsonl")),
-        count: None,
-        image_size: None,
-        seed: None,
-        shapes: None,
-        shape_radius: None,
-        background: None,
-        anonymous: false,
+        ..Default::default()
     };
     let mut run = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
     let s = run.train(Some(2), false).unwrap();

@@ -5,6 +5,7 @@
 //! prompt, target). Nothing is loaded whole: a sample reads only its scene and view.
 
 pub mod prism;
+pub mod synthetic;
 pub mod tar_index;
 pub mod taskgrasp;
 

@@ -75,6 +75,31 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The evaluation data path without a model (read the scene from its tar, decode the view,
+    /// cloud, candidates, matching at the label's point) on synthetic PRISM sets it writes
+    /// itself (640x480, 10 views, 20 obs per view, gzip): samples/s and peak RSS per size, each
+    /// size measured in a fresh process.
+    Data {
+        /// Scenes of each set (one measurement per size).
+        #[arg(long, value_delimiter = ',', default_value = "4,16")]
+        scenes: Vec<usize>,
+        #[arg(long, default_value_t = 10)]
+        views: usize,
+        #[arg(long, default_value_t = 20)]
+        obs: usize,
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 480)]
+        height: usize,
+        /// Where to write the sets (default: a temporary folder, removed afterwards).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// Measure an existing PRISM folder in this process (what each size runs).
+        #[arg(long, hide = true)]
+        read: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Write a model folder with synthetic weights (default: the mid-size config) to time predict/demo on it.
     WriteModel {
         /// Tokenizer and preprocessor folder to copy.
@@ -158,6 +183,28 @@ impl BenchCommand {
                 config,
                 out,
             } => write_model(&tokenizer, config.as_deref(), &out),
+            BenchCommand::Data {
+                scenes,
+                views,
+                obs,
+                width,
+                height,
+                dir,
+                read,
+                json,
+            } => match read {
+                Some(root) => measure_data(&root),
+                None => {
+                    let set = graspmolmo_data::datasets::synthetic::SyntheticPrism {
+                        views,
+                        obs_per_view: obs,
+                        width,
+                        height,
+                        ..Default::default()
+                    };
+                    bench_data(&scenes, set, dir.as_deref(), json)
+                }
+            },
             BenchCommand::Preprocess {
                 tokenizer,
                 image,
@@ -286,6 +333,132 @@ fn preprocess(
         println!("|---|---|---|---|");
         for (p, w, h, s) in rows {
             println!("| {p} | {w}x{h} | {:.2} ms | {:.1} |", s * 1e3, 1.0 / s);
+        }
+    }
+    Ok(0)
+}
+
+/// What one size's measurement prints (one JSON line).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct DataBench {
+    scenes: usize,
+    samples: usize,
+    seconds: f64,
+    samples_per_s: f64,
+    peak_rss_bytes: Option<u64>,
+    correct: usize,
+}
+
+/// `bench data --read DIR`: the oracle evaluation of a PRISM folder, timed, in this process.
+fn measure_data(root: &Path) -> anyhow::Result<u8> {
+    use graspmolmo_data::datasets::prism::{Prism, Split};
+    use graspmolmo_infer::eval::{run_prism, Chooser, RunOptions};
+    let out = tempfile_dir()?;
+    let t = Instant::now();
+    let data = Prism::open(root).map_err(InferError::from)?;
+    let opts = RunOptions {
+        out: out.clone(),
+        resume: false,
+        limit: None,
+    };
+    let s = run_prism(
+        &data,
+        Split::Test,
+        &Chooser::Oracle,
+        &opts,
+        &mut |_, _, _| {},
+    )?;
+    let seconds = t.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&out);
+    let r = DataBench {
+        scenes: data.index.len(),
+        samples: s.samples,
+        seconds,
+        samples_per_s: s.samples as f64 / seconds,
+        peak_rss_bytes: bench::peak_rss_bytes(),
+        correct: s.correct,
+    };
+    println!("{}", serde_json::to_string(&r)?);
+    Ok(0)
+}
+
+/// A fresh folder under the system's temporary folder.
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let p = std::env::temp_dir().join(format!(
+        "graspmolmo-bench-{}-{}",
+        std::process::id(),
+        Instant::now().elapsed().as_nanos()
+    ));
+    std::fs::create_dir_all(&p).with_context(|| format!("cannot create {}", p.display()))?;
+    Ok(p)
+}
+
+/// `bench data`: writes each set, then measures it in a child process (peak RSS of the read
+/// path alone, so it can be compared across sizes).
+fn bench_data(
+    sizes: &[usize],
+    set: graspmolmo_data::datasets::synthetic::SyntheticPrism,
+    dir: Option<&Path>,
+    json: bool,
+) -> anyhow::Result<u8> {
+    let root = match dir {
+        Some(d) => d.to_path_buf(),
+        None => tempfile_dir()?,
+    };
+    let exe = std::env::current_exe().context("cannot find this binary to measure in a child")?;
+    let mut results = Vec::new();
+    for &n in sizes {
+        let path = root.join(format!("prism-{n}"));
+        if !path.join("test.csv").is_file() {
+            let t = Instant::now();
+            let rows = graspmolmo_data::datasets::synthetic::SyntheticPrism { scenes: n, ..set }
+                .write(&path)
+                .map_err(InferError::from)?;
+            eprintln!(
+                "wrote {n} scenes ({rows} samples) to {} in {:.1} s",
+                path.display(),
+                t.elapsed().as_secs_f64()
+            );
+        }
+        let out = std::process::Command::new(&exe)
+            .args(["bench", "data", "--read"])
+            .arg(&path)
+            .output()
+            .context("cannot run the measurement")?;
+        if !out.status.success() {
+            anyhow::bail!(
+                "measuring {}: {}",
+                path.display(),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        let mut r: DataBench = serde_json::from_slice(&out.stdout)?;
+        r.scenes = n;
+        results.push(r);
+    }
+    if dir.is_none() {
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    if json {
+        println!("{}", serde_json::to_string(&results)?);
+    } else {
+        println!(
+            "PRISM data path (scene from tar, view decode, cloud, candidates, matching, results line; no model), one process per size"
+        );
+        println!("| scenes | samples | time | samples/s | peak RSS |");
+        println!("|---|---|---|---|---|");
+        for r in &results {
+            println!(
+                "| {} | {} | {:.2} s | {:.0} | {} |",
+                r.scenes,
+                r.samples,
+                r.seconds,
+                r.samples_per_s,
+                r.peak_rss_bytes.map_or("-".into(), |b| format!(
+                    "{:.0} MiB",
+                    b as f64 / (1u64 << 20) as f64
+                ))
+            );
         }
     }
     Ok(0)

@@ -61,7 +61,8 @@ pub struct EvalArgs {
     dtype: DtypeArg,
     #[arg(long, default_value_t = 256)]
     max_new_tokens: usize,
-    /// Evaluate a baseline instead of a model: random (a uniformly drawn candidate).
+    /// Evaluate a baseline instead of a model: random (a uniformly drawn candidate) or oracle
+    /// (pointing at the label's own grasp point: what perfect pointing reaches).
     #[arg(long)]
     baseline: Option<String>,
     /// Seed of the random baseline.
@@ -107,10 +108,11 @@ impl EvalCommand {
                 name: common.model.clone().unwrap_or_default(),
             },
             (None, Some("random")) => Chooser::Random { seed: common.seed },
+            (None, Some("oracle")) => Chooser::Oracle,
             (None, other) => {
                 return Err(bad_arg(
                     "baseline",
-                    format!("{other:?} is not a baseline (random)"),
+                    format!("{other:?} is not a baseline (random, oracle)"),
                 ))
             }
         };
