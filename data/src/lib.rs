@@ -1,6 +1,7 @@
 //! Everything that is data before it is a tensor: the Molmo tokenizer and prompt templates, the
 //! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
-//! token layout), and the point syntax of Molmo/GraspMolmo answers.
+//! token layout), the point syntax of Molmo/GraspMolmo answers, scene geometry and grasp points,
+//! and the readers of the released datasets (PRISM, TaskGrasp-Image).
 
 pub mod cloud;
 pub mod datasets;
