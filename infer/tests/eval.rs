@@ -459,4 +459,23 @@ fn bad_input_is_a_typed_error_or_a_counted_failure_naming_the_file() {
         assert_eq!(l["correct"], false);
     }
     assert!(results.iter().any(|l| l["error"].is_null()));
+    // A tar cut off in the middle of a member (an interrupted download): that scene fails,
+    // saying where the tar ends.
+    let cut = member.offset as usize + member.size as usize / 2;
+    std::fs::write(&tar, &bytes[..cut]).unwrap();
+    let o = run(&prism, &out("o5"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let results = lines(&out("o5"));
+    let cut_rows: Vec<&serde_json::Value> = results
+        .iter()
+        .filter(|l| l["scene_id"] == scene["scene_id"])
+        .collect();
+    assert!(!cut_rows.is_empty());
+    for l in cut_rows {
+        let e = l["error"].as_str().unwrap();
+        assert!(
+            e.starts_with("corrupt_hdf5") && e.contains("the tar ends"),
+            "{e}"
+        );
+    }
 }
