@@ -488,16 +488,7 @@ pub fn run_prism(
         .filter(|r| !done_rows.contains(&(r.row as u64)))
         .collect();
     // Consecutive rows of one (scene, view) form a group.
-    let mut i = 0;
-    while i < todo.len() {
-        let mut j = i + 1;
-        while j < todo.len()
-            && todo[j].scene_path == todo[i].scene_path
-            && todo[j].view_id == todo[i].view_id
-        {
-            j += 1;
-        }
-        let group = &todo[i..j];
+    for group in todo.chunk_by(|a, b| a.scene_path == b.scene_path && a.view_id == b.view_id) {
         let view = data
             .scene(&group[0].scene_path)
             .and_then(|s| s.view(&group[0].view_id));
@@ -566,7 +557,6 @@ pub fn run_prism(
             correct += line.correct as usize;
             progress(finished, total, correct);
         }
-        i = j;
     }
     finish(&opts.out, "prism", split.name(), chooser, &results.path)
 }
@@ -653,16 +643,7 @@ pub fn run_taskgrasp(
         .iter()
         .filter(|t| !done_keys.contains(&triple_key(t)))
         .collect();
-    let mut i = 0;
-    while i < todo.len() {
-        let mut j = i + 1;
-        while j < todo.len()
-            && todo[j].object_id == todo[i].object_id
-            && todo[j].view_id == todo[i].view_id
-        {
-            j += 1;
-        }
-        let group = &todo[i..j];
+    for group in todo.chunk_by(|a, b| a.object_id == b.object_id && a.view_id == b.view_id) {
         let answers = match data.view(&group[0].object_id, &group[0].view_id) {
             Err(e) => group
                 .iter()
@@ -712,7 +693,6 @@ pub fn run_taskgrasp(
             correct += line.correct as usize;
             progress(finished, total, correct);
         }
-        i = j;
     }
     finish(
         &opts.out,

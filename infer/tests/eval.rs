@@ -11,23 +11,10 @@ use std::process::Command;
 use graspmolmo_data::datasets::prism::{Prism, FAR_CLIP};
 use graspmolmo_data::datasets::taskgrasp::TaskGraspImage;
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
-use graspmolmo_tests::{fixture, read_json};
+use graspmolmo_tests::{copy_dir, fixture, read_json};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.path().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), &to).unwrap();
-        }
-    }
 }
 
 /// A writable copy of the fixture datasets (the tar index is cached beside the data).

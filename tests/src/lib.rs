@@ -26,6 +26,20 @@ pub fn read_json(rel: impl AsRef<Path>) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
+/// Copies a folder tree (tests work on writable copies of fixture datasets).
+pub fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap_or_else(|e| panic!("{}: {e}", dst.display()));
+    let entries = std::fs::read_dir(src).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
+    for e in entries.flatten() {
+        let to = dst.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), &to).unwrap_or_else(|err| panic!("{}: {err}", to.display()));
+        }
+    }
+}
+
 /// The tiny Molmo's `config.json` with its ViT on `px`-pixel crops (`vision_backbone_override`
 /// gets `image_default_input_size` and the matching `image_num_pos`).
 pub fn tiny_config_with_crop(px: usize) -> serde_json::Value {

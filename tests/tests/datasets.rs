@@ -12,7 +12,7 @@ use graspmolmo_data::datasets::taskgrasp::{Positives, TaskGraspImage};
 use graspmolmo_data::grasp_points::{CloudIndex, PointSource, MIN_Z};
 use graspmolmo_data::GripperGeometry;
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
-use graspmolmo_tests::{fixture, read_json};
+use graspmolmo_tests::{copy_dir, fixture, read_json};
 
 fn index() -> serde_json::Value {
     read_json("datasets/datasets.json")
@@ -24,19 +24,6 @@ fn copy_of(rel: &str) -> (tempfile::TempDir, PathBuf) {
     let dst = dir.path().join(Path::new(rel).file_name().unwrap());
     copy_dir(&fixture(rel), &dst);
     (dir, dst)
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.path().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), &to).unwrap();
-        }
-    }
 }
 
 fn f64s(v: &serde_json::Value) -> Vec<f64> {

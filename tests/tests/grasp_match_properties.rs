@@ -111,14 +111,31 @@ fn scene() -> impl Strategy<Value = (Vec<[f64; 3]>, Vec<CameraFromGrasp>, [f64; 
         })
 }
 
+/// The indexed matcher's answer on a scene, and brute force's (`usize::MAX`: no answer).
+fn both(
+    pts: &[[f64; 3]],
+    grasps: &[CameraFromGrasp],
+    px: [f64; 2],
+) -> (
+    Result<graspmolmo_infer::matcher::MatchResult, MatchError>,
+    usize,
+) {
+    let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();
+    let cloud = PointCloud {
+        points: pts.to_vec(),
+        pixels: vec![],
+    };
+    (
+        match_grasp(&cloud, &k, grasps, px, &MatchOptions::default()),
+        brute_force(pts, &k, grasps, px),
+    )
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(400))]
     #[test]
     fn indexed_matcher_equals_brute_force((pts, grasps, px) in scene()) {
-        let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();
-        let cloud = PointCloud { points: pts.clone(), pixels: vec![] };
-        let ours = match_grasp(&cloud, &k, &grasps, px, &MatchOptions::default());
-        let want = brute_force(&pts, &k, &grasps, px);
+        let (ours, want) = both(&pts, &grasps, px);
         if want == usize::MAX {
             prop_assert!(ours.is_err());
         } else {
@@ -162,10 +179,8 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(200))]
     #[test]
     fn far_clouds_match_like_brute_force_and_warn((pts, grasps, px) in far_scene()) {
-        let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();
+        let (ours, want) = both(&pts, &grasps, px);
         let cloud = PointCloud { points: pts.clone(), pixels: vec![] };
-        let ours = match_grasp(&cloud, &k, &grasps, px, &MatchOptions::default());
-        let want = brute_force(&pts, &k, &grasps, px);
         if want == usize::MAX {
             prop_assert!(ours.is_err());
         } else {

@@ -6,23 +6,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use graspmolmo_tests::{fixture, read_json};
+use graspmolmo_tests::{copy_dir, fixture, read_json};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.path().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), &to).unwrap();
-        }
-    }
 }
 
 fn config(dir: &Path, data: &Path) -> PathBuf {
