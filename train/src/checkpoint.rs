@@ -43,6 +43,33 @@ pub struct TrainerState {
     pub style_rng: SplitMix64,
     pub skipped_examples: u64,
     pub tokens_seen: f64,
+    /// Processes of the run that wrote it (1 for older checkpoints).
+    #[serde(default = "one")]
+    pub world_size: usize,
+    /// Whether the moments are ZeRO-1 shards (`optimizer-zero-*.safetensors`).
+    #[serde(default)]
+    pub zero1: bool,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// The ZeRO-1 layout file: which flat range each shard file holds.
+pub const ZERO_LAYOUT_FILE: &str = "optimizer-zero.json";
+
+/// The shard file of one rank.
+pub fn zero_shard_file(rank: usize, world: usize) -> String {
+    format!("optimizer-zero-{rank:03}-of-{world:03}.safetensors")
+}
+
+/// How the shard files of a checkpoint cut the flat vector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ZeroLayout {
+    pub world: usize,
+    pub shard_len: usize,
+    pub total: usize,
+    pub segments: Vec<crate::flat::Segment>,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -65,22 +92,106 @@ pub fn step_dir_name(step: u64) -> String {
 
 static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
-/// Writes the checkpoint of `step` under `root` atomically; returns its folder.
+/// Writes the checkpoint of `step` under `root` atomically; returns its folder. Every rank
+/// calls it: rank 0 writes the model, the trainer state and (unsharded) the moments; with ZeRO-1
+/// every rank writes its shard of the moments into the same partial folder before rank 0 renames
+/// it into place.
 pub fn save(
     root: &Path,
     files: &ModelConfig,
     model: &TrainModel,
     optimizer: &Optimizer,
     state: &TrainerState,
+    par: &crate::parallel::DataParallel,
 ) -> Result<PathBuf> {
-    std::fs::create_dir_all(root).map_err(io(root))?;
+    let comm = par.comm.as_ref();
+    let lead = comm.rank() == 0;
     let name = step_dir_name(state.step);
     let target = root.join(&name);
-    let partial = root.join(format!(".{name}.partial-{}", std::process::id()));
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+    let partial = root.join(format!(".{name}.partial"));
+    if lead {
+        std::fs::create_dir_all(root).map_err(io(root))?;
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+        }
+        std::fs::create_dir_all(&partial).map_err(io(&partial))?;
+        write_model(&partial, files, model)?;
+        let nth = WRITES.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+        if std::env::var(STALL_ENV)
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            == Some(nth)
+        {
+            eprintln!("STALLING IN CHECKPOINT WRITE {nth} ({})", partial.display());
+            std::thread::sleep(std::time::Duration::from_secs(600));
+        }
+        if par.zero.is_none() {
+            let mut moments: HashMap<String, Tensor> = HashMap::new();
+            for p in &optimizer.params {
+                if let (Some(m), Some(v)) = (&p.exp_avg, &p.exp_avg_sq) {
+                    moments.insert(format!("exp_avg.{}", p.name), m.clone());
+                    moments.insert(format!("exp_avg_sq.{}", p.name), v.clone());
+                }
+            }
+            let opath = partial.join(OPTIMIZER_FILE);
+            candle_core::safetensors::save(&moments, &opath)?;
+            fsync(&opath)?;
+        } else {
+            let layout = ZeroLayout {
+                world: comm.world_size(),
+                shard_len: par.layout.shard_len(),
+                total: par.layout.total,
+                segments: par.layout.segments.clone(),
+            };
+            let lpath = partial.join(ZERO_LAYOUT_FILE);
+            let json = serde_json::to_vec_pretty(&layout).map_err(|e| TrainError::Checkpoint {
+                path: lpath.clone(),
+                reason: e.to_string(),
+            })?;
+            std::fs::write(&lpath, json).map_err(io(&lpath))?;
+            fsync(&lpath)?;
+        }
     }
-    std::fs::create_dir_all(&partial).map_err(io(&partial))?;
+    comm.barrier()?;
+    if let Some(z) = &par.zero {
+        let n = z.exp_avg.len();
+        let dev = candle_core::Device::Cpu;
+        let shard: HashMap<String, Tensor> = [
+            (
+                "exp_avg".to_string(),
+                Tensor::from_slice(&z.exp_avg, n, &dev)?,
+            ),
+            (
+                "exp_avg_sq".to_string(),
+                Tensor::from_slice(&z.exp_avg_sq, n, &dev)?,
+            ),
+        ]
+        .into();
+        let spath = partial.join(zero_shard_file(comm.rank(), comm.world_size()));
+        candle_core::safetensors::save(&shard, &spath)?;
+        fsync(&spath)?;
+    }
+    comm.barrier()?;
+    if lead {
+        let spath = partial.join(STATE_FILE);
+        let json = serde_json::to_vec_pretty(state).map_err(|e| TrainError::Checkpoint {
+            path: spath.clone(),
+            reason: e.to_string(),
+        })?;
+        std::fs::write(&spath, json).map_err(io(&spath))?;
+        fsync(&spath)?;
+        if target.exists() {
+            std::fs::remove_dir_all(&target).map_err(io(&target))?;
+        }
+        std::fs::rename(&partial, &target).map_err(io(&target))?;
+        fsync(root)?;
+    }
+    comm.barrier()?;
+    Ok(target)
+}
+
+/// The model files of a checkpoint: config, tokenizer and processor files, weights.
+fn write_model(dir: &Path, files: &ModelConfig, model: &TrainModel) -> Result<()> {
     for f in MODEL_FILES {
         let src = match f {
             "preprocessor_config.json" => files.preprocessor_path(),
@@ -88,55 +199,80 @@ pub fn save(
         };
         if f == "config.json" {
             // The architecture actually trained (it differs from base/ for a random init of another config).
-            let dst = partial.join(f);
+            let dst = dir.join(f);
             std::fs::write(&dst, &model.config_json).map_err(io(&dst))?;
             fsync(&dst)?;
             continue;
         }
         if src.is_file() {
-            let dst = partial.join(f);
+            let dst = dir.join(f);
             std::fs::copy(&src, &dst).map_err(io(&dst))?;
             fsync(&dst)?;
         }
     }
     let weights: HashMap<String, Tensor> = model.current_weights().into_iter().collect();
-    let wpath = partial.join("model.safetensors");
+    let wpath = dir.join("model.safetensors");
     candle_core::safetensors::save(&weights, &wpath)?;
-    fsync(&wpath)?;
+    fsync(&wpath)
+}
 
-    let nth = WRITES.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
-    if std::env::var(STALL_ENV)
-        .ok()
-        .and_then(|v| v.parse::<u64>().ok())
-        == Some(nth)
-    {
-        eprintln!("STALLING IN CHECKPOINT WRITE {nth} ({})", partial.display());
-        std::thread::sleep(std::time::Duration::from_secs(600));
+/// This rank's ZeRO-1 moments from a checkpoint written by any number of ranks: the saved shard
+/// files are read where they overlap this rank's range of `layout` (re-sharding on another
+/// world size).
+pub fn restore_zero(
+    dir: &Path,
+    layout: &crate::flat::FlatLayout,
+    rank: usize,
+) -> Result<crate::parallel::ZeroShard> {
+    let lpath = dir.join(ZERO_LAYOUT_FILE);
+    let bad = |path: &Path, reason: String| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(&lpath).map_err(|e| {
+        bad(
+            &lpath,
+            format!("{e} (a ZeRO-1 run resumes from a ZeRO-1 checkpoint)"),
+        )
+    })?;
+    let saved: ZeroLayout = serde_json::from_str(&text).map_err(|e| bad(&lpath, e.to_string()))?;
+    if saved.total != layout.total || saved.segments != layout.segments {
+        return Err(bad(
+            &lpath,
+            "the checkpoint's trained parameters differ from this run's (freeze settings or model)"
+                .into(),
+        ));
     }
-
-    let mut moments: HashMap<String, Tensor> = HashMap::new();
-    for p in &optimizer.params {
-        if let (Some(m), Some(v)) = (&p.exp_avg, &p.exp_avg_sq) {
-            moments.insert(format!("exp_avg.{}", p.name), m.clone());
-            moments.insert(format!("exp_avg_sq.{}", p.name), v.clone());
+    let range = layout.shard(rank);
+    let mut out = crate::parallel::ZeroShard {
+        exp_avg: vec![0.0; range.len()],
+        exp_avg_sq: vec![0.0; range.len()],
+    };
+    for q in 0..saved.world {
+        let qr = q * saved.shard_len..(q + 1) * saved.shard_len;
+        let (a, b) = (
+            qr.start.max(range.start),
+            qr.end.min(range.end).min(saved.total),
+        );
+        if a >= b {
+            continue;
+        }
+        let p = dir.join(zero_shard_file(q, saved.world));
+        let t =
+            candle_core::safetensors::load(&p, &Device::Cpu).map_err(|e| bad(&p, e.to_string()))?;
+        for (key, dst) in [
+            ("exp_avg", &mut out.exp_avg),
+            ("exp_avg_sq", &mut out.exp_avg_sq),
+        ] {
+            let v: Vec<f32> = t
+                .get(key)
+                .ok_or_else(|| bad(&p, format!("no tensor {key}")))?
+                .narrow(0, a - qr.start, b - a)?
+                .to_vec1()?;
+            dst[a - range.start..b - range.start].copy_from_slice(&v);
         }
     }
-    let opath = partial.join(OPTIMIZER_FILE);
-    candle_core::safetensors::save(&moments, &opath)?;
-    fsync(&opath)?;
-    let spath = partial.join(STATE_FILE);
-    let json = serde_json::to_vec_pretty(state).map_err(|e| TrainError::Checkpoint {
-        path: spath.clone(),
-        reason: e.to_string(),
-    })?;
-    std::fs::write(&spath, json).map_err(io(&spath))?;
-    fsync(&spath)?;
-    if target.exists() {
-        std::fs::remove_dir_all(&target).map_err(io(&target))?;
-    }
-    std::fs::rename(&partial, &target).map_err(io(&target))?;
-    fsync(root)?;
-    Ok(target)
+    Ok(out)
 }
 
 /// The newest complete checkpoint under `root` (a `step-*` folder with its state file).

@@ -201,6 +201,9 @@ pub struct RunSettings {
     /// `auto` (bf16 compute with f32 master weights on a GPU, f32 on the CPU), `f32` or `bf16`.
     #[serde(default)]
     pub precision: crate::trainer::Precision,
+    /// Shard the Adam moments over the ranks of a distributed run (ZeRO-1).
+    #[serde(default)]
+    pub zero1: bool,
 }
 
 fn batch_default() -> usize {

@@ -14,6 +14,8 @@ pub enum TrainError {
         index: usize,
         reason: String,
     },
+    #[error("distributed run: {0}")]
+    Distributed(String),
     #[error("non-finite value: {0}; stopping (the last good checkpoint is kept)")]
     NonFinite(String),
     #[error("checkpoint {path}: {reason}")]

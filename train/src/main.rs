@@ -97,8 +97,26 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     };
     let cfg = RunConfig::from_file(config)?;
     let device = graspmolmo_model::default_device();
-    let mut run = Run::new(cfg, cli.resume.as_deref(), &device)?;
+    let launch = graspmolmo_train::dist::detect(|k| std::env::var(k).ok())?;
+    let comm = graspmolmo_train::dist::connect(&launch, &device)?;
+    let lead = comm.rank() == 0;
+    if lead || launch.world_size > 1 {
+        eprintln!(
+            "graspmolmo-train: {launch}; collectives: {}; device {:?}{}",
+            comm.backend(),
+            device,
+            if cfg.run.zero1 {
+                "; ZeRO-1 (Adam moments sharded)"
+            } else {
+                ""
+            }
+        );
+    }
+    let mut run = Run::distributed(cfg, cli.resume.as_deref(), &device, comm)?;
     let summary = run.train(cli.max_steps, !cli.quiet)?;
+    if !lead {
+        return Ok(());
+    }
     if cli.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -148,7 +166,8 @@ fn main() -> ExitCode {
                     | TrainError::Example { .. }
                     | TrainError::DataPipeline(_)
                     | TrainError::Weights(_)
-                    | TrainError::Checkpoint { .. },
+                    | TrainError::Checkpoint { .. }
+                    | TrainError::Distributed(_),
                 ) => 2,
                 _ => 1,
             };

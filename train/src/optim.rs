@@ -5,7 +5,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{backprop::GradStore, DType, Tensor, Var};
+use candle_core::{backprop::GradStore, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::{Result, TrainError};
@@ -227,44 +227,35 @@ impl Optimizer {
             .collect()
     }
 
-    /// Clips the gradients per component (in place in the returned map) and reports the norms.
-    pub fn clip(&self, mut grads: GradStore) -> Result<(BTreeMap<String, Tensor>, ClipReport)> {
-        let mut sq: BTreeMap<Component, f32> = Component::ALL.iter().map(|c| (*c, 0.0)).collect();
-        let mut found = BTreeMap::new();
-        // Gradients are moved out of the store, so that scaling one frees the unscaled copy.
-        for p in &self.params {
-            if let Some(g) = grads.remove(p.var.as_tensor()) {
-                let g = g.to_dtype(DType::F32)?;
-                let n = g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()?;
-                *sq.entry(p.component).or_default() += n * n;
-                found.insert(p.name.clone(), g);
+    /// Clips the gradients per component and reports the norms (one process: the canonical
+    /// chunked norm of [`crate::flat`], as data-parallel runs compute it).
+    pub fn clip(&self, grads: GradStore) -> Result<(BTreeMap<String, Tensor>, ClipReport)> {
+        let layout = crate::flat::FlatLayout::new(&self.params, 1);
+        let (mut flat, present) = layout.gather_grads(&self.params, Some(&grads))?;
+        drop(grads);
+        let (coefs, report) =
+            crate::flat::clip_coefficients(&layout.square_sums(&flat, 0), &self.groups)?;
+        layout.scale(&mut flat, 0, &coefs);
+        Ok((self.unflatten(&layout, &flat, &present)?, report))
+    }
+
+    /// Per-parameter gradient tensors from a flat vector, for the parameters flagged present.
+    pub fn unflatten(
+        &self,
+        layout: &crate::flat::FlatLayout,
+        flat: &[f32],
+        present: &[f32],
+    ) -> Result<BTreeMap<String, Tensor>> {
+        let mut out = BTreeMap::new();
+        for ((p, s), &has) in self.params.iter().zip(&layout.segments).zip(present) {
+            if has > 0.0 {
+                let w = p.var.as_tensor();
+                let g =
+                    Tensor::from_slice(&flat[s.offset..s.offset + s.len], w.shape(), w.device())?;
+                out.insert(p.name.clone(), g);
             }
         }
-        let mut report = ClipReport::default();
-        let mut coefs = BTreeMap::new();
-        for (c, s) in &sq {
-            let norm = s.sqrt();
-            if !norm.is_finite() {
-                return Err(TrainError::NonFinite(format!(
-                    "gradient norm of the {} group is {norm}",
-                    c.name()
-                )));
-            }
-            let max = self.groups[c].max_grad_norm as f32;
-            let coef = (max / (norm + 1e-6)).min(1.0);
-            report.pre_clip_norm.insert(*c, norm);
-            report.clip_coef.insert(*c, coef);
-            coefs.insert(*c, coef);
-        }
-        let mut clipped = BTreeMap::new();
-        for p in &self.params {
-            if let Some(g) = found.remove(&p.name) {
-                let coef = coefs[&p.component];
-                let g = if coef < 1.0 { (g * coef as f64)? } else { g };
-                clipped.insert(p.name.clone(), g);
-            }
-        }
-        Ok((clipped, report))
+        Ok(out)
     }
 
     /// One AdamW step with already clipped gradients (parameters without one are skipped).
@@ -274,24 +265,12 @@ impl Optimizer {
     /// tensor ops. Both round exactly like the tensor-op sequence.
     pub fn step(&mut self, grads: &BTreeMap<String, Tensor>) -> Result<()> {
         self.step += 1;
-        let step = self.step as i32;
+        let (groups, schedule, step) = (&self.groups, self.schedule, self.step);
         for p in &mut self.params {
             let Some(g) = grads.get(&p.name) else {
                 continue;
             };
-            let cfg = self.groups[&p.component];
-            let lr = self.schedule.lr(cfg.lr, self.step);
-            let (b1, b2) = cfg.betas;
-            let coef = AdamCoefficients {
-                one_minus_b1: 1.0 - b1,
-                b2,
-                one_minus_b2: 1.0 - b2,
-                inv_bias2_sqrt: 1.0 / (1.0 - b2.powi(step)).sqrt(),
-                eps: cfg.eps,
-                decay: 1.0 - lr * cfg.weight_decay,
-                decays: cfg.weight_decay != 0.0,
-                step_size: lr / (1.0 - b1.powi(step)),
-            };
+            let coef = AdamCoefficients::at(&groups[&p.component], &schedule, step);
             let w = p.var.as_tensor();
             if self.fused_cpu && fused::applies(w, g) {
                 let g = g.contiguous()?;
@@ -321,7 +300,7 @@ impl Optimizer {
 
 /// The scalars of one parameter's AdamW step.
 #[derive(Debug, Clone, Copy)]
-struct AdamCoefficients {
+pub(crate) struct AdamCoefficients {
     one_minus_b1: f64,
     b2: f64,
     one_minus_b2: f64,
@@ -333,6 +312,34 @@ struct AdamCoefficients {
 }
 
 impl AdamCoefficients {
+    /// The coefficients of a component's group at optimizer step `step` (the first is 1).
+    pub(crate) fn at(cfg: &GroupConfig, schedule: &Schedule, step: u64) -> Self {
+        let lr = schedule.lr(cfg.lr, step);
+        let (b1, b2) = cfg.betas;
+        let step = step as i32;
+        Self {
+            one_minus_b1: 1.0 - b1,
+            b2,
+            one_minus_b2: 1.0 - b2,
+            inv_bias2_sqrt: 1.0 / (1.0 - b2.powi(step)).sqrt(),
+            eps: cfg.eps,
+            decay: 1.0 - lr * cfg.weight_decay,
+            decays: cfg.weight_decay != 0.0,
+            step_size: lr / (1.0 - b1.powi(step)),
+        }
+    }
+
+    /// The element-wise f32 step over flat slices (moments, then the weight), rounding exactly
+    /// as the fused CPU ops and the tensor ops do: the sharded optimizer's update.
+    pub(crate) fn step_slices(&self, w: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        let k = fused::Scalars::of(self);
+        for (((w, m), v), &g) in w.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            *m = k.first(*m, g);
+            *v = k.second(*v, g);
+            *w = k.update(*w, *m, *v);
+        }
+    }
+
     /// The step as tensor ops (any device and dtype): new weights, first and second moments.
     fn tensor_step(
         &self,
@@ -415,21 +422,66 @@ mod fused {
         }
     }
 
-    /// `m = m + (g - m) * (1 - b1)`.
+    /// The f32 constants and per-element arithmetic of one AdamW step: the one definition of
+    /// the rounding that the fused ops and the sharded optimizer share.
+    #[derive(Debug, Clone, Copy)]
+    pub struct Scalars {
+        one_minus_b1: f32,
+        b2: f32,
+        one_minus_b2: f32,
+        inv_b2: f32,
+        eps: f32,
+        decay: f32,
+        decays: bool,
+        step: f32,
+    }
+
+    impl Scalars {
+        pub fn of(k: &AdamCoefficients) -> Self {
+            Self {
+                one_minus_b1: k.one_minus_b1 as f32,
+                b2: k.b2 as f32,
+                one_minus_b2: k.one_minus_b2 as f32,
+                inv_b2: k.inv_bias2_sqrt as f32,
+                eps: k.eps as f32,
+                decay: k.decay as f32,
+                decays: k.decays,
+                step: k.step_size as f32,
+            }
+        }
+
+        /// `m = m + (g - m) * (1 - b1)`.
+        #[inline]
+        pub fn first(&self, m: f32, g: f32) -> f32 {
+            m + ((g - m) * self.one_minus_b1 + 0.0)
+        }
+
+        /// `v = v * b2 + g^2 * (1 - b2)`.
+        #[inline]
+        pub fn second(&self, v: f32, g: f32) -> f32 {
+            (v * self.b2 + 0.0) + ((g * g) * self.one_minus_b2 + 0.0)
+        }
+
+        /// `w = w * (1 - lr wd) - m / (sqrt(v) / sqrt(bias2) + eps) * lr / bias1`.
+        #[inline]
+        pub fn update(&self, w: f32, m: f32, v: f32) -> f32 {
+            let denom = (v.sqrt() * self.inv_b2 + 0.0) * 1.0 + self.eps;
+            let base = if self.decays { w * self.decay + 0.0 } else { w };
+            base - ((m / denom) * self.step + 0.0)
+        }
+    }
+
     pub fn first_moment(k: AdamCoefficients) -> Moment<impl Fn(f32, f32) -> f32> {
-        let c = k.one_minus_b1 as f32;
-        Moment("adamw-first-moment", move |m, g| m + ((g - m) * c + 0.0))
+        let s = Scalars::of(&k);
+        Moment("adamw-first-moment", move |m, g| s.first(m, g))
     }
 
-    /// `v = v * b2 + g^2 * (1 - b2)`.
     pub fn second_moment(k: AdamCoefficients) -> Moment<impl Fn(f32, f32) -> f32> {
-        let (b2, c) = (k.b2 as f32, k.one_minus_b2 as f32);
-        Moment("adamw-second-moment", move |v, g| {
-            (v * b2 + 0.0) + ((g * g) * c + 0.0)
-        })
+        let s = Scalars::of(&k);
+        Moment("adamw-second-moment", move |v, g| s.second(v, g))
     }
 
-    /// `w = w * (1 - lr wd) - m / (sqrt(v) / sqrt(bias2) + eps) * lr / bias1`.
+    /// The weight update of one step.
     pub struct Update(pub AdamCoefficients);
     impl InplaceOp3 for Update {
         fn name(&self) -> &'static str {
@@ -444,14 +496,10 @@ mod fused {
             s3: &CpuStorage,
             l3: &Layout,
         ) -> candle_core::Result<()> {
-            let k = self.0;
-            let (inv_b2, eps) = (k.inv_bias2_sqrt as f32, k.eps as f32);
-            let (decay, step) = (k.decay as f32, k.step_size as f32);
+            let k = Scalars::of(&self.0);
             let (w, m, v) = (slice_mut(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
             for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
-                let denom = (v.sqrt() * inv_b2 + 0.0) * 1.0 + eps;
-                let base = if k.decays { *w * decay + 0.0 } else { *w };
-                *w = base - ((m / denom) * step + 0.0);
+                *w = k.update(*w, m, v);
             }
             Ok(())
         }

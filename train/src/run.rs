@@ -15,10 +15,12 @@ use crate::batch::{tokenize, TrainExample};
 use crate::checkpoint::{self, TrainerState};
 use crate::config::{EvalConfig, RunConfig};
 use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
+use crate::dist::{Collective, SingleProcess};
 use crate::optim::{Optimizer, Schedule};
+use crate::parallel::DataParallel;
 use crate::sources::{PrismSource, TaskGraspSource};
 use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
-use crate::trainer::{train_step, StepReport, TrainModel};
+use crate::trainer::{StepReport, TrainModel};
 use crate::{Result, TrainError};
 use graspmolmo_data::datasets::prism::Split;
 
@@ -50,6 +52,8 @@ pub struct Run {
     pub cfg: RunConfig,
     pub model: TrainModel,
     pub optimizer: Optimizer,
+    /// The data-parallel step (one process: trivial collectives).
+    pub par: DataParallel,
     pub sampler: MixtureSampler,
     pub style_rng: SplitMix64,
     pub sources: Vec<Box<dyn Dataset>>,
@@ -116,9 +120,20 @@ pub fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
 }
 
 impl Run {
-    /// Sets up a fresh run, or continues from `resume` (a checkpoint folder, or a run folder whose
-    /// newest complete checkpoint is used).
+    /// Sets up a fresh run in one process, or continues from `resume` (a checkpoint folder, or a
+    /// run folder whose newest complete checkpoint is used).
     pub fn new(cfg: RunConfig, resume: Option<&Path>, device: &Device) -> Result<Self> {
+        Self::distributed(cfg, resume, device, Box::new(SingleProcess))
+    }
+
+    /// Like [`new`](Self::new), as one rank of a data-parallel run over `comm`. Every rank
+    /// builds the same model and sampler; each trains on its share of every global batch.
+    pub fn distributed(
+        cfg: RunConfig,
+        resume: Option<&Path>,
+        device: &Device,
+        comm: Box<dyn Collective>,
+    ) -> Result<Self> {
         cfg.check()?;
         let sources = build_sources(&cfg)?;
         let weights: Vec<f64> = cfg.data.sources.iter().map(|s| s.weight).collect();
@@ -185,22 +200,35 @@ impl Run {
         }
         model.set_compute_dtype(cfg.run.precision.compute_dtype(device))?;
         let mut optimizer = Optimizer::new(model.trained.clone(), cfg.optim.groups(), schedule)?;
+        let mut par = DataParallel::new(comm, cfg.run.zero1, &optimizer);
         let mut style_rng = SplitMix64(cfg.data.seed ^ 0x0057_171E);
         let (mut skipped, mut tokens_seen) = (0, 0.0);
         if let (Some(dir), Some(s)) = (&resume_dir, &state) {
-            checkpoint::restore_optimizer(dir, &mut optimizer, device)?;
+            match (s.zero1, cfg.run.zero1) {
+                (true, true) => par.zero = Some(checkpoint::restore_zero(dir, &par.layout, par.rank())?),
+                (false, false) => checkpoint::restore_optimizer(dir, &mut optimizer, device)?,
+                (saved, now) => {
+                    return Err(TrainError::Config(format!(
+                        "{} was written with run.zero1 = {saved}; resume it with the same setting (this run has {now})",
+                        dir.display()
+                    )))
+                }
+            }
             optimizer.step = s.step;
             sampler.state = s.sampler.clone();
             style_rng = s.style_rng;
             skipped = s.skipped_examples;
             tokens_seen = s.tokens_seen;
-            truncate_metrics(&cfg.run.out.join("metrics.jsonl"), s.step)?;
+            if par.rank() == 0 {
+                truncate_metrics(&cfg.run.out.join("metrics.jsonl"), s.step)?;
+            }
             tracing::info!("resuming from {} (step {})", dir.display(), s.step);
         }
         Ok(Self {
             cfg,
             model,
             optimizer,
+            par,
             sampler,
             style_rng,
             sources,
@@ -222,6 +250,8 @@ impl Run {
             style_rng: self.style_rng,
             skipped_examples: self.skipped,
             tokens_seen: self.tokens_seen,
+            world_size: self.par.world(),
+            zero1: self.par.zero.is_some(),
         }
     }
 
@@ -267,32 +297,44 @@ impl Run {
             &self.model,
             &self.optimizer,
             &self.state(),
+            &self.par,
         )?;
-        checkpoint::prune(&root, self.cfg.run.keep_last)?;
+        if self.par.rank() == 0 {
+            checkpoint::prune(&root, self.cfg.run.keep_last)?;
+        }
+        self.par.comm.barrier()?;
         Ok(dir)
     }
 
-    /// Trains until `run.max_steps` (or `stop_at`, if smaller).
+    /// Trains until `run.max_steps` (or `stop_at`, if smaller). Only rank 0 writes metrics, the
+    /// config copy and the progress bar.
     pub fn train(&mut self, stop_at: Option<u64>, progress: bool) -> Result<RunSummary> {
         let end = stop_at.map_or(self.cfg.run.max_steps, |s| s.min(self.cfg.run.max_steps));
+        let lead = self.par.rank() == 0;
         std::fs::create_dir_all(&self.cfg.run.out).map_err(|source| TrainError::Io {
             path: self.cfg.run.out.clone(),
             source,
         })?;
-        let cfg_copy = self.cfg.run.out.join("config.toml");
-        if let Ok(text) = toml::to_string_pretty(&self.cfg) {
-            graspmolmo_weights::fsutil::write_atomic(&cfg_copy, text.as_bytes())?;
-        }
         let metrics_path = self.cfg.run.out.join("metrics.jsonl");
-        let mut metrics = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics_path)
-            .map_err(|source| TrainError::Io {
-                path: metrics_path.clone(),
-                source,
-            })?;
-        let bar = if progress {
+        let mut metrics = if lead {
+            let cfg_copy = self.cfg.run.out.join("config.toml");
+            if let Ok(text) = toml::to_string_pretty(&self.cfg) {
+                graspmolmo_weights::fsutil::write_atomic(&cfg_copy, text.as_bytes())?;
+            }
+            Some(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&metrics_path)
+                    .map_err(|source| TrainError::Io {
+                        path: metrics_path.clone(),
+                        source,
+                    })?,
+            )
+        } else {
+            None
+        };
+        let bar = if progress && lead {
             indicatif::ProgressBar::new(end)
         } else {
             indicatif::ProgressBar::hidden()
@@ -316,16 +358,18 @@ impl Run {
             let t = Instant::now();
             let batch = self.next_batch()?;
             let tokens: usize = batch.iter().map(|e| e.input_ids.len()).sum();
-            let report = train_step(
+            let local = self.par.share(batch);
+            let report = self.par.step(
                 &self.model,
                 &mut self.optimizer,
-                &batch,
+                &local,
+                self.sources.len(),
                 self.cfg.optim.z_loss_scale,
             )?;
             let step_s = t.elapsed().as_secs_f64();
             self.tokens_seen += tokens as f64;
             let eval = match &self.cfg.eval {
-                Some(e) if self.step().is_multiple_of(e.every) || self.step() == end => {
+                Some(e) if lead && (self.step().is_multiple_of(e.every) || self.step() == end) => {
                     let acc = self.evaluate(e)?;
                     summary.eval_point_accuracy.push((self.step(), acc));
                     Some(acc)
@@ -349,16 +393,18 @@ impl Run {
                 skipped_examples: self.skipped,
                 eval_point_accuracy: eval,
             };
-            let mut json =
-                serde_json::to_vec(&line).map_err(|e| TrainError::Config(e.to_string()))?;
-            json.push(b'\n');
-            metrics
-                .write_all(&json)
-                .and_then(|_| metrics.flush())
-                .map_err(|source| TrainError::Io {
-                    path: metrics_path.clone(),
-                    source,
-                })?;
+            if let Some(metrics) = metrics.as_mut() {
+                let mut json =
+                    serde_json::to_vec(&line).map_err(|e| TrainError::Config(e.to_string()))?;
+                json.push(b'\n');
+                metrics
+                    .write_all(&json)
+                    .and_then(|_| metrics.flush())
+                    .map_err(|source| TrainError::Io {
+                        path: metrics_path.clone(),
+                        source,
+                    })?;
+            }
             if self.step().is_multiple_of(self.cfg.run.checkpoint_every) || self.step() == end {
                 summary.last_checkpoint = Some(self.save_checkpoint()?);
             }

@@ -404,34 +404,90 @@ pub struct StepReport {
     pub lrs: BTreeMap<String, f64>,
 }
 
-/// The gradients of the batch loss (summed over the examples, each backwarded on its own with
-/// the batch divisor) and the loss values.
-pub fn batch_gradients(
+/// What a rank's examples contribute to a step's loss and metrics (sums, before the divisor).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LossSums {
+    pub ce: f64,
+    pub z: f64,
+    pub correct: usize,
+    /// Per source index: (CE sum, loss tokens).
+    pub per_source: BTreeMap<usize, (f64, f64)>,
+}
+
+impl LossSums {
+    /// The step report of (all ranks') sums over `n_total` loss tokens; a non-finite loss is an
+    /// error.
+    pub fn report(&self, n_total: f64) -> Result<StepReport> {
+        let ce_loss = (self.ce / n_total) as f32;
+        let z_loss = (self.z / n_total) as f32;
+        let total = ce_loss + z_loss;
+        if !total.is_finite() {
+            return Err(TrainError::NonFinite(format!(
+                "loss is {total} (ce {ce_loss}, z {z_loss})"
+            )));
+        }
+        Ok(StepReport {
+            step: 0,
+            ce_loss,
+            z_loss,
+            total_loss: total,
+            n_loss_tokens: n_total,
+            accuracy: self.correct as f64 / n_total,
+            per_source_ce: self
+                .per_source
+                .iter()
+                .filter(|(_, (_, n))| *n > 0.0)
+                .map(|(k, (c, n))| (*k, c / n.max(1.0)))
+                .collect(),
+            clip: ClipReport::default(),
+            lrs: BTreeMap::new(),
+        })
+    }
+
+    /// As a flat vector `[ce, z, correct, (ce_s, n_s) for s in 0..n_sources]` (for a reduce).
+    pub fn to_vec(&self, n_sources: usize) -> Vec<f64> {
+        let mut v = vec![self.ce, self.z, self.correct as f64];
+        for s in 0..n_sources {
+            let (c, n) = self.per_source.get(&s).copied().unwrap_or_default();
+            v.extend([c, n]);
+        }
+        v
+    }
+
+    pub fn from_vec(v: &[f64]) -> Self {
+        Self {
+            ce: v[0],
+            z: v[1],
+            correct: v[2] as usize,
+            per_source: v[3..]
+                .chunks_exact(2)
+                .enumerate()
+                .map(|(s, c)| (s, (c[0], c[1])))
+                .collect(),
+        }
+    }
+}
+
+/// The gradients of `batch`'s share of a loss over `n_total` loss tokens (summed over the
+/// examples, each backwarded on its own with the divisor), and the loss sums. `None` for an
+/// empty share.
+pub fn local_gradients(
     model: &TrainModel,
     batch: &[TrainExample],
     z_loss_scale: f64,
-) -> Result<(candle_core::backprop::GradStore, StepReport)> {
-    let n_total: f64 = batch.iter().map(TrainExample::loss_weight).sum();
-    if n_total <= 0.0 {
-        return Err(TrainError::Example {
-            source_name: "batch".into(),
-            index: 0,
-            reason: "no target tokens in the batch".into(),
-        });
-    }
+    n_total: f64,
+) -> Result<(Option<candle_core::backprop::GradStore>, LossSums)> {
     let mut grads: Option<candle_core::backprop::GradStore> = None;
-    let (mut ce, mut z) = (0f64, 0f64);
-    let mut correct = 0usize;
-    let mut per_source: BTreeMap<usize, (f64, f64)> = BTreeMap::new();
+    let mut sums = LossSums::default();
     let cast = model.compute_model()?;
     let compute = cast.as_ref().unwrap_or(&model.model);
     let head = model.trained_head();
     for ex in batch {
         let l = example_gradients(compute, head, ex, z_loss_scale, 1.0 / n_total)?;
-        ce += l.ce_sum;
-        z += l.z_sum;
-        correct += l.correct;
-        let e = per_source.entry(ex.source).or_default();
+        sums.ce += l.ce_sum;
+        sums.z += l.z_sum;
+        sums.correct += l.correct;
+        let e = sums.per_source.entry(ex.source).or_default();
         e.0 += l.ce_sum;
         e.1 += l.n_tokens;
         let g = l.grads;
@@ -451,51 +507,47 @@ pub fn batch_gradients(
             }
         });
     }
-    let ce_loss = (ce / n_total) as f32;
-    let z_loss = (z / n_total) as f32;
-    let total = ce_loss + z_loss;
-    if !total.is_finite() {
-        return Err(TrainError::NonFinite(format!(
-            "loss is {total} (ce {ce_loss}, z {z_loss})"
-        )));
+    Ok((grads, sums))
+}
+
+/// The gradients of the batch loss (summed over the examples, each backwarded on its own with
+/// the batch divisor) and the loss values, in one process.
+pub fn batch_gradients(
+    model: &TrainModel,
+    batch: &[TrainExample],
+    z_loss_scale: f64,
+) -> Result<(candle_core::backprop::GradStore, StepReport)> {
+    let n_total: f64 = batch.iter().map(TrainExample::loss_weight).sum();
+    if n_total <= 0.0 {
+        return Err(TrainError::Example {
+            source_name: "batch".into(),
+            index: 0,
+            reason: "no target tokens in the batch".into(),
+        });
     }
+    let (grads, sums) = local_gradients(model, batch, z_loss_scale, n_total)?;
+    let report = sums.report(n_total)?;
     Ok((
         grads.ok_or_else(|| TrainError::Config("empty batch".into()))?,
-        StepReport {
-            step: 0,
-            ce_loss,
-            z_loss,
-            total_loss: total,
-            n_loss_tokens: n_total,
-            accuracy: correct as f64 / n_total,
-            per_source_ce: per_source
-                .into_iter()
-                .map(|(k, (c, n))| (k, c / n.max(1.0)))
-                .collect(),
-            clip: ClipReport::default(),
-            lrs: BTreeMap::new(),
-        },
+        report,
     ))
 }
 
-/// Gradients, clipping and one AdamW step over `batch`.
+/// Gradients, clipping and one AdamW step over `batch`, in one process.
 pub fn train_step(
     model: &TrainModel,
     optimizer: &mut Optimizer,
     batch: &[TrainExample],
     z_loss_scale: f64,
 ) -> Result<StepReport> {
-    let (grads, mut report) = batch_gradients(model, batch, z_loss_scale)?;
-    let (clipped, clip) = optimizer.clip(grads)?;
-    report.lrs = optimizer
-        .next_lrs()
-        .into_iter()
-        .map(|(c, lr)| (c.name().to_string(), lr))
-        .collect();
-    optimizer.step(&clipped)?;
-    report.step = optimizer.step;
-    report.clip = clip;
-    Ok(report)
+    let n_sources = batch.iter().map(|e| e.source + 1).max().unwrap_or(0);
+    crate::parallel::DataParallel::new(Box::new(crate::dist::SingleProcess), false, optimizer).step(
+        model,
+        optimizer,
+        batch,
+        n_sources,
+        z_loss_scale,
+    )
 }
 
 #[cfg(test)]
