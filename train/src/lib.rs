@@ -14,6 +14,7 @@ pub mod flat;
 pub mod inspect;
 pub mod optim;
 pub mod parallel;
+pub mod plan;
 pub mod run;
 pub mod sources;
 pub mod synthetic;

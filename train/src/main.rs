@@ -47,6 +47,27 @@ struct Cli {
 
 #[derive(clap::Subcommand)]
 enum Sub {
+    /// Per-GPU memory of the run's model under plain data parallelism (ddp), ZeRO-1 and LoRA,
+    /// from the model config and freeze settings, and which fits.
+    Plan {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        gpus: usize,
+        /// Memory of one GPU, GiB.
+        #[arg(long)]
+        gpu_memory: f64,
+        /// Tokens of one example (760: a 640x480 frame and the GraspMolmo prompt).
+        #[arg(long, default_value_t = 760)]
+        tokens: usize,
+        /// Crops of one example's image (7 for 640x480).
+        #[arg(long, default_value_t = 7)]
+        crops: usize,
+        #[arg(long, default_value_t = 16)]
+        lora_rank: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the first examples of the run's mixture in sampling order (no model is loaded):
     /// source, prompt, target, image size and the sha256 of the decoded RGB bytes.
     Inspect {
@@ -83,7 +104,61 @@ fn inspect(config: &std::path::Path, count: usize, json: bool) -> anyhow::Result
     Ok(())
 }
 
+fn plan(cli: &Sub) -> anyhow::Result<()> {
+    let Sub::Plan {
+        config,
+        gpus,
+        gpu_memory,
+        tokens,
+        crops,
+        lora_rank,
+        json,
+    } = cli
+    else {
+        return Ok(());
+    };
+    let cfg = RunConfig::from_file(config)?;
+    let inputs = graspmolmo_train::plan::PlanInputs {
+        gpus: *gpus,
+        gpu_memory_gib: *gpu_memory,
+        tokens: *tokens,
+        crops: *crops,
+        lora_rank: *lora_rank,
+        ..Default::default()
+    };
+    let p = graspmolmo_train::plan::plan(&cfg, inputs)?;
+    if *json {
+        println!("{}", serde_json::to_string(&p)?);
+        return Ok(());
+    }
+    let g = |b: f64| format!("{:.1}", b / (1u64 << 30) as f64);
+    println!(
+        "{} parameters ({} trained, {} in rank-{lora_rank} LoRA adapters); {} GPUs of {} GiB; one example of {} tokens, {} crops at a time",
+        p.parameters, p.trained_parameters, p.lora_parameters, p.gpus, p.gpu_memory_gib, p.tokens_per_example, p.crops_per_example
+    );
+    println!("| scheme | weights | gradients | master weights | moments | activations | total GiB | fits |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for s in &p.schemes {
+        let t = &s.terms;
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {} |",
+            s.scheme,
+            g(t.weights),
+            g(t.gradients),
+            g(t.master_weights),
+            g(t.moments),
+            g(t.activations),
+            s.total_gib,
+            if s.fits { "yes" } else { "no" }
+        );
+    }
+    Ok(())
+}
+
 fn run(cli: &Cli) -> anyhow::Result<()> {
+    if let Some(sub @ Sub::Plan { .. }) = &cli.command {
+        return plan(sub);
+    }
     if let Some(Sub::Inspect {
         config,
         count,
