@@ -100,7 +100,7 @@ pub const LORA_TARGETS: [&str; 4] = ["att_proj", "attn_out", "ff_proj", "ff_out"
 
 /// The plan of `cfg` on `inputs`.
 pub fn plan(cfg: &RunConfig, inputs: PlanInputs) -> Result<Plan> {
-    if inputs.gpus == 0 || !(inputs.gpu_memory_gib > 0.0) {
+    if inputs.gpus == 0 || inputs.gpu_memory_gib.is_nan() || inputs.gpu_memory_gib <= 0.0 {
         return Err(TrainError::Config(
             "plan: --gpus and --gpu-memory must be positive".into(),
         ));
