@@ -190,8 +190,38 @@ pub fn save(
     Ok(target)
 }
 
-/// The model files of a checkpoint: config, tokenizer and processor files, weights.
+/// PEFT's adapter files of a LoRA checkpoint.
+pub const ADAPTER_FILE: &str = "adapter_model.safetensors";
+pub const ADAPTER_CONFIG: &str = "adapter_config.json";
+
+/// The model files of a checkpoint: config, tokenizer and processor files, weights; with LoRA,
+/// the adapters in the PEFT layout instead (the base stays where `model.base` names it).
 fn write_model(dir: &Path, files: &ModelConfig, model: &TrainModel) -> Result<()> {
+    if let Some(lora) = &model.lora {
+        let apath = dir.join(ADAPTER_FILE);
+        let tensors: HashMap<String, Tensor> = lora.peft_tensors().into_iter().collect();
+        candle_core::safetensors::save(&tensors, &apath)?;
+        fsync(&apath)?;
+        let cpath = dir.join(ADAPTER_CONFIG);
+        let json = serde_json::to_vec_pretty(&lora.peft_config(&files.base)).map_err(|e| {
+            TrainError::Checkpoint {
+                path: cpath.clone(),
+                reason: e.to_string(),
+            }
+        })?;
+        std::fs::write(&cpath, json).map_err(io(&cpath))?;
+        return fsync(&cpath);
+    }
+    write_model_files(dir, files, &model.config_json)?;
+    let weights: HashMap<String, Tensor> = model.current_weights().into_iter().collect();
+    let wpath = dir.join("model.safetensors");
+    candle_core::safetensors::save(&weights, &wpath)?;
+    fsync(&wpath)
+}
+
+/// A model folder's files besides the weights: `config_json` as config.json, the tokenizer and
+/// processor files from the base.
+fn write_model_files(dir: &Path, files: &ModelConfig, config_json: &str) -> Result<()> {
     for f in MODEL_FILES {
         let src = match f {
             "preprocessor_config.json" => files.preprocessor_path(),
@@ -200,7 +230,7 @@ fn write_model(dir: &Path, files: &ModelConfig, model: &TrainModel) -> Result<()
         if f == "config.json" {
             // The architecture actually trained (it differs from base/ for a random init of another config).
             let dst = dir.join(f);
-            std::fs::write(&dst, &model.config_json).map_err(io(&dst))?;
+            std::fs::write(&dst, config_json).map_err(io(&dst))?;
             fsync(&dst)?;
             continue;
         }
@@ -210,10 +240,85 @@ fn write_model(dir: &Path, files: &ModelConfig, model: &TrainModel) -> Result<()
             fsync(&dst)?;
         }
     }
-    let weights: HashMap<String, Tensor> = model.current_weights().into_iter().collect();
-    let wpath = dir.join("model.safetensors");
-    candle_core::safetensors::save(&weights, &wpath)?;
-    fsync(&wpath)
+    Ok(())
+}
+
+/// The saved adapters of a LoRA checkpoint (PEFT names).
+pub fn read_adapters(dir: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let p = dir.join(ADAPTER_FILE);
+    candle_core::safetensors::load(&p, device).map_err(|e| TrainError::Checkpoint {
+        path: p.clone(),
+        reason: format!("{e} (a LoRA run resumes from a LoRA checkpoint)"),
+    })
+}
+
+/// Merges a LoRA checkpoint's adapters into its base: a model folder (the base's files with
+/// `W + alpha / r * B A` written into `model.safetensors`) that inference loads as is.
+pub fn merge_lora(base: &Path, adapter_dir: &Path, out: &Path) -> Result<PathBuf> {
+    let cpath = adapter_dir.join(ADAPTER_CONFIG);
+    let text = std::fs::read_to_string(&cpath).map_err(io(&cpath))?;
+    let acfg: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+            path: cpath.clone(),
+            reason: e.to_string(),
+        })?;
+    let (r, alpha) = match (acfg["r"].as_f64(), acfg["lora_alpha"].as_f64()) {
+        (Some(r), Some(a)) if r > 0.0 => (r, a),
+        _ => {
+            return Err(TrainError::Checkpoint {
+                path: cpath,
+                reason: "needs positive r and lora_alpha".into(),
+            })
+        }
+    };
+    let adapters = read_adapters(adapter_dir, &Device::Cpu)?;
+    let model = TrainModel::from_dir(base, &crate::trainer::FreezeSpec::none(), &Device::Cpu)?;
+    let mut weights = model.current_weights();
+    let mut merged = 0;
+    for (k, a) in &adapters {
+        let Some(m) = k
+            .strip_prefix("base_model.model.")
+            .and_then(|k| k.strip_suffix(".lora_A.weight"))
+        else {
+            continue;
+        };
+        let name = format!("{m}.weight");
+        let b = adapters
+            .get(&format!("base_model.model.{m}.lora_B.weight"))
+            .ok_or_else(|| TrainError::Checkpoint {
+                path: adapter_dir.join(ADAPTER_FILE),
+                reason: format!("no lora_B for {m}"),
+            })?;
+        let w = weights.get(&name).ok_or_else(|| TrainError::Checkpoint {
+            path: adapter_dir.join(ADAPTER_FILE),
+            reason: format!("the base has no weight {name}"),
+        })?;
+        let m = crate::trainer::merge_adapter(w, a, b, alpha / r)?;
+        weights.insert(name, m);
+        merged += 1;
+    }
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let files = ModelConfig {
+        base: base.to_path_buf(),
+        init: "pretrained".into(),
+        config: None,
+        preprocessor: None,
+        seed: 0,
+    };
+    let partial = out.join(".merge.partial");
+    std::fs::create_dir_all(&partial).map_err(io(&partial))?;
+    write_model_files(&partial, &files, &model.config_json)?;
+    let tensors: HashMap<String, Tensor> = weights.into_iter().collect();
+    let wpath = partial.join("model.safetensors");
+    candle_core::safetensors::save(&tensors, &wpath)?;
+    fsync(&wpath)?;
+    for e in std::fs::read_dir(&partial).map_err(io(&partial))?.flatten() {
+        let to = out.join(e.file_name());
+        std::fs::rename(e.path(), &to).map_err(io(&to))?;
+    }
+    let _ = std::fs::remove_dir(&partial);
+    tracing::info!("merged {merged} adapters into {}", out.display());
+    Ok(out.to_path_buf())
 }
 
 /// This rank's ZeRO-1 moments from a checkpoint written by any number of ranks: the saved shard

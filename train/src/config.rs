@@ -20,6 +20,39 @@ pub struct RunConfig {
     pub run: RunSettings,
     #[serde(default)]
     pub eval: Option<EvalConfig>,
+    /// Train low-rank adapters on a frozen base instead of the weights themselves.
+    #[serde(default)]
+    pub lora: Option<LoraConfig>,
+}
+
+/// LoRA (`W x + alpha / rank * B A x` on the target linears of the decoder blocks); adapters are
+/// saved in the PEFT layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraConfig {
+    #[serde(default = "lora_rank")]
+    pub rank: usize,
+    #[serde(default = "lora_alpha")]
+    pub alpha: f64,
+    /// Linear layers of the decoder blocks to adapt (module names).
+    #[serde(default = "lora_targets")]
+    pub targets: Vec<String>,
+    /// Seed of the A matrices' initialisation (B starts at zero).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn lora_rank() -> usize {
+    16
+}
+fn lora_alpha() -> f64 {
+    32.0
+}
+fn lora_targets() -> Vec<String> {
+    crate::plan::LORA_TARGETS
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
 }
 
 /// Where the starting weights come from.
@@ -383,6 +416,11 @@ impl RunConfig {
         }
         if let Some(e) = &self.eval {
             check_radius(e.shape_radius, "eval")?;
+        }
+        if let Some(l) = &self.lora {
+            if l.rank == 0 || l.targets.is_empty() || !l.alpha.is_finite() {
+                return bad("lora: rank must be > 0, targets not empty, alpha finite".into());
+            }
         }
         Ok(())
     }

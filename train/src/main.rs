@@ -47,6 +47,18 @@ struct Cli {
 
 #[derive(clap::Subcommand)]
 enum Sub {
+    /// Merge a LoRA checkpoint's adapters (PEFT layout) into its base: a model folder that
+    /// `graspmolmo predict --model` loads as is.
+    MergeLora {
+        /// The base model folder the adapters were trained on.
+        #[arg(long)]
+        base: PathBuf,
+        /// A checkpoint folder with adapter_model.safetensors and adapter_config.json.
+        #[arg(long)]
+        adapter: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Per-GPU memory of the run's model under plain data parallelism (ddp), ZeRO-1 and LoRA,
     /// from the model config and freeze settings, and which fits.
     Plan {
@@ -156,6 +168,11 @@ fn plan(cli: &Sub) -> anyhow::Result<()> {
 }
 
 fn run(cli: &Cli) -> anyhow::Result<()> {
+    if let Some(Sub::MergeLora { base, adapter, out }) = &cli.command {
+        let dir = graspmolmo_train::checkpoint::merge_lora(base, adapter, out)?;
+        println!("{}", dir.display());
+        return Ok(());
+    }
     if let Some(sub @ Sub::Plan { .. }) = &cli.command {
         return plan(sub);
     }

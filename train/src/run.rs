@@ -164,6 +164,10 @@ impl Run {
             ),
         };
         let (mut model, state) = match &resume_dir {
+            Some(dir) if cfg.lora.is_some() => (
+                TrainModel::from_dir(&cfg.model.base, freeze, device)?,
+                Some(checkpoint::read_state(dir)?),
+            ),
             Some(dir) => (
                 TrainModel::from_dir(dir, freeze, device)?,
                 Some(checkpoint::read_state(dir)?),
@@ -199,6 +203,13 @@ impl Run {
             )));
         }
         model.set_compute_dtype(cfg.run.precision.compute_dtype(device))?;
+        if let Some(l) = &cfg.lora {
+            let saved = match &resume_dir {
+                Some(dir) => Some(checkpoint::read_adapters(dir, device)?),
+                None => None,
+            };
+            model = model.with_lora(l, saved.as_ref())?;
+        }
         let mut optimizer = Optimizer::new(model.trained.clone(), cfg.optim.groups(), schedule)?;
         let mut par = DataParallel::new(comm, cfg.run.zero1, &optimizer);
         let mut style_rng = SplitMix64(cfg.data.seed ^ 0x0057_171E);
@@ -423,7 +434,13 @@ impl Run {
             .with_shapes(lo, hi)
             .with_radius(rmin, rmax)
             .with_background(e.background);
-        evaluate_pointing(&self.model.model, &self.processor, &set, &self.device)
+        // With LoRA the adapters are only in the compute model.
+        let adapted = match self.model.lora {
+            Some(_) => self.model.compute_model()?,
+            None => None,
+        };
+        let model = adapted.as_ref().unwrap_or(&self.model.model);
+        evaluate_pointing(model, &self.processor, &set, &self.device)
     }
 }
 

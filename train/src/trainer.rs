@@ -70,6 +70,68 @@ pub struct TrainModel {
     compute_dtype: DType,
     /// Frozen weights cast to `compute_dtype` once (trained ones are cast every step).
     frozen_compute: HashMap<String, Tensor>,
+    /// LoRA: the adapters (then the only trained tensors) and their scale.
+    pub lora: Option<Lora>,
+}
+
+/// Low-rank adapters: for each target weight `W` [out, in], `A` [r, in] and `B` [out, r];
+/// the model runs `W + scale * B A` with `scale = alpha / r`.
+#[derive(Debug, Clone)]
+pub struct Lora {
+    pub rank: usize,
+    pub alpha: f64,
+    pub targets: Vec<String>,
+    /// (weight name, A, B) in name order.
+    pub adapters: Vec<(String, Var, Var)>,
+}
+
+impl Lora {
+    pub fn scale(&self) -> f64 {
+        self.alpha / self.rank as f64
+    }
+
+    /// The PEFT module name of a weight (`...att_proj.weight` -> `...att_proj`).
+    pub fn module(weight: &str) -> &str {
+        weight.strip_suffix(".weight").unwrap_or(weight)
+    }
+
+    /// The adapters under PEFT's names (`base_model.model.<module>.lora_A.weight`, `lora_B`).
+    pub fn peft_tensors(&self) -> BTreeMap<String, Tensor> {
+        let mut out = BTreeMap::new();
+        for (w, a, b) in &self.adapters {
+            let m = Self::module(w);
+            out.insert(
+                format!("base_model.model.{m}.lora_A.weight"),
+                a.as_tensor().clone(),
+            );
+            out.insert(
+                format!("base_model.model.{m}.lora_B.weight"),
+                b.as_tensor().clone(),
+            );
+        }
+        out
+    }
+
+    /// PEFT's `adapter_config.json`.
+    pub fn peft_config(&self, base: &Path) -> serde_json::Value {
+        serde_json::json!({
+            "peft_type": "LORA",
+            "task_type": "CAUSAL_LM",
+            "r": self.rank,
+            "lora_alpha": self.alpha,
+            "lora_dropout": 0.0,
+            "bias": "none",
+            "fan_in_fan_out": false,
+            "target_modules": self.targets,
+            "base_model_name_or_path": base.display().to_string(),
+        })
+    }
+}
+
+/// `W + scale * B A`, the merged weight of one adapter.
+pub fn merge_adapter(w: &Tensor, a: &Tensor, b: &Tensor, scale: f64) -> Result<Tensor> {
+    let delta = (b.matmul(a)? * scale)?.to_dtype(w.dtype())?;
+    Ok((w + delta)?)
 }
 
 /// Weight name of the output head, which `example_gradients` differentiates itself.
@@ -146,7 +208,97 @@ impl TrainModel {
             trained,
             compute_dtype: DType::F32,
             frozen_compute: HashMap::new(),
+            lora: None,
         })
+    }
+
+    /// Freezes every weight and adds LoRA adapters to the target linears of the decoder blocks
+    /// (A seeded uniform in `±1/sqrt(in)`, B zero, as PEFT starts), which become the only trained
+    /// tensors. `adapters` (PEFT names) restores saved ones instead.
+    pub fn with_lora(
+        mut self,
+        cfg: &crate::config::LoraConfig,
+        adapters: Option<&HashMap<String, Tensor>>,
+    ) -> Result<Self> {
+        for (name, v) in std::mem::take(&mut self.trained) {
+            self.weights.insert(name, v.as_tensor().detach());
+        }
+        let dev = self.model.device().clone();
+        let mut rng = crate::data::SplitMix64(cfg.seed ^ 0x10_4A);
+        let mut list = Vec::new();
+        for (name, w) in &self.weights {
+            let is_target = name.contains("transformer.blocks.")
+                && name.ends_with(".weight")
+                && w.rank() == 2
+                && cfg.targets.iter().any(|t| name.contains(&format!(".{t}.")));
+            if !is_target {
+                continue;
+            }
+            let (out_f, in_f) = w.dims2()?;
+            let m = Lora::module(name);
+            let (a, b) = match adapters {
+                Some(saved) => {
+                    let get = |k: String| {
+                        saved
+                            .get(&k)
+                            .cloned()
+                            .ok_or_else(|| TrainError::Checkpoint {
+                                path: "adapter_model.safetensors".into(),
+                                reason: format!("no tensor {k}"),
+                            })
+                    };
+                    (
+                        get(format!("base_model.model.{m}.lora_A.weight"))?.to_device(&dev)?,
+                        get(format!("base_model.model.{m}.lora_B.weight"))?.to_device(&dev)?,
+                    )
+                }
+                None => {
+                    let bound = (in_f as f64).powf(-0.5);
+                    let v: Vec<f32> = (0..cfg.rank * in_f)
+                        .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
+                        .collect();
+                    (
+                        Tensor::from_vec(v, (cfg.rank, in_f), &dev)?,
+                        Tensor::zeros((out_f, cfg.rank), DType::F32, &dev)?,
+                    )
+                }
+            };
+            if a.dims() != [cfg.rank, in_f] || b.dims() != [out_f, cfg.rank] {
+                return Err(TrainError::Config(format!(
+                    "lora: adapters of {name} have shapes {:?} and {:?}, expected [{}, {in_f}] and [{out_f}, {}]",
+                    a.dims(),
+                    b.dims(),
+                    cfg.rank,
+                    cfg.rank
+                )));
+            }
+            list.push((
+                name.clone(),
+                Var::from_tensor(&a.to_dtype(DType::F32)?)?,
+                Var::from_tensor(&b.to_dtype(DType::F32)?)?,
+            ));
+        }
+        if list.is_empty() {
+            return Err(TrainError::Config(format!(
+                "lora: no decoder weight matches the targets {:?}",
+                cfg.targets
+            )));
+        }
+        for (w, a, b) in &list {
+            let m = Lora::module(w);
+            self.trained.push((format!("{m}.lora_A.weight"), a.clone()));
+            self.trained.push((format!("{m}.lora_B.weight"), b.clone()));
+        }
+        self.trained.sort_by(|a, b| a.0.cmp(&b.0));
+        self.lora = Some(Lora {
+            rank: cfg.rank,
+            alpha: cfg.alpha,
+            targets: cfg.targets.clone(),
+            adapters: list,
+        });
+        let dtype = self.compute_dtype;
+        self.set_compute_dtype(dtype)?;
+        Ok(self)
     }
 
     /// Runs forward and backward in `dtype` (bf16 for mixed precision); master weights and the
@@ -173,6 +325,22 @@ impl TrainModel {
     /// For mixed precision, the model a step runs: built over `compute_dtype` casts of the master
     /// `Var`s, so that gradients flow back to them in f32. `None` in f32: the step runs `model`.
     pub fn compute_model(&self) -> Result<Option<Molmo>> {
+        if let Some(lora) = &self.lora {
+            // The base (frozen) with `W + scale B A` on the targets, in the graph of the adapters.
+            let mut map: HashMap<String, Tensor> = if self.compute_dtype == DType::F32 {
+                self.weights.clone().into_iter().collect()
+            } else {
+                self.frozen_compute.clone()
+            };
+            for (name, a, b) in &lora.adapters {
+                let w = &map[name];
+                let merged = merge_adapter(w, a.as_tensor(), b.as_tensor(), lora.scale())?;
+                map.insert(name.clone(), merged);
+            }
+            let vb =
+                candle_nn::VarBuilder::from_tensors(map, self.compute_dtype, self.model.device());
+            return Ok(Some(Molmo::new(&self.config, vb)?));
+        }
         if self.compute_dtype == DType::F32 {
             return Ok(None);
         }
@@ -246,11 +414,14 @@ impl TrainModel {
         Self::from_tensors(config, json, tensors, freeze, device)
     }
 
-    /// Current values of every weight (trained ones read from their `Var`).
+    /// Current values of every weight (trained ones read from their `Var`); with LoRA, the
+    /// base weights (the adapters are separate: [`Lora::peft_tensors`]).
     pub fn current_weights(&self) -> BTreeMap<String, Tensor> {
         let mut out = self.weights.clone();
-        for (name, v) in &self.trained {
-            out.insert(name.clone(), v.as_tensor().clone());
+        if self.lora.is_none() {
+            for (name, v) in &self.trained {
+                out.insert(name.clone(), v.as_tensor().clone());
+            }
         }
         out
     }
