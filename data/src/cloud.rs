@@ -107,6 +107,37 @@ impl DepthImage {
         })
     }
 
+    /// Decodes depth bytes: a float `.npy` [H, W] (recognised by its magic; metres times `scale`)
+    /// or a 16-bit PNG as in [`decode_png_with`](Self::decode_png_with). `name` labels errors.
+    pub fn decode(bytes: &[u8], scale: f64, opts: DepthOptions, name: &str) -> Result<Self> {
+        let path = Path::new(name);
+        let d = if bytes.starts_with(b"\x93NUMPY") {
+            let a = NpyArray::from_bytes(bytes, path)?;
+            a.expect_shape(path, "a depth image", &[None, None])?;
+            Self {
+                width: a.shape[1],
+                height: a.shape[0],
+                data: a.data.iter().map(|&v| (v * scale) as f32).collect(),
+            }
+        } else {
+            Self::decode_png_with(bytes, scale, opts).map_err(|e| match e {
+                DataError::Image { reason, .. } => DataError::Image {
+                    path: path.into(),
+                    reason,
+                },
+                DataError::EightBitDepth { .. } => DataError::EightBitDepth { path: path.into() },
+                other => other,
+            })?
+        };
+        if d.width == 0 || d.height == 0 {
+            return Err(DataError::EmptyImage {
+                width: d.width,
+                height: d.height,
+            });
+        }
+        Ok(d)
+    }
+
     /// Decodes a single-channel 16-bit PNG whose values times `scale` are metres; 8-bit PNGs are
     /// refused.
     pub fn decode_png(bytes: &[u8], scale: f64) -> Result<Self> {

@@ -21,7 +21,7 @@ pub enum CloudError {
 }
 
 /// Where a candidate's grasp point came from.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum PointSource {
     /// The nearest of `count` cloud points inside the finger volume.

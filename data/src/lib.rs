@@ -6,6 +6,7 @@
 pub mod cloud;
 pub mod datasets;
 pub mod error;
+pub mod formatter;
 pub mod fsutil;
 pub mod geometry;
 pub mod grasp_points;

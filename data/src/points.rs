@@ -281,24 +281,38 @@ fn escape(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// Molmo's `points_to_text`: one decimal, several points sorted by (x, y) after rounding.
-pub fn format_points(points: &[Point], alt: &str, text: &str) -> String {
-    let mut rounded: Vec<(f64, f64)> = points
-        .iter()
-        .map(|p| ((p.x * 10.0).round() / 10.0, (p.y * 10.0).round() / 10.0))
-        .collect();
-    let (alt, text) = (escape(alt), escape(text));
+/// `round(v, 1)` of a numpy float, as Molmo's formatter calls it on its point arrays: numpy's
+/// `rint(v * 10) / 10` (ties to even after the product's own rounding, so 0.05 gives 0.0, where
+/// Python's correctly rounded `round` on a plain float would give 0.1).
+pub fn round1(v: f64) -> f64 {
+    (v * 10.0).round_ties_even() / 10.0
+}
+
+/// Molmo's `DataFormatter.points_to_text` (allenai/molmo `olmo/data/data_formatter.py`) on
+/// points already in 0-100 coordinates: each coordinate `round(v, 1)`, several points sorted by
+/// the key `x * 10000 + y` of the rounded values (a stable sort), `<point>` for one point and
+/// `<points x1= y1= ...>` for more; texts are written as they are, as in the original.
+pub fn points_to_text(points: &[Point], label_text: &str, alt_text: &str) -> String {
+    let mut rounded: Vec<(f64, f64)> = points.iter().map(|p| (round1(p.x), round1(p.y))).collect();
     if rounded.len() == 1 {
         let (x, y) = rounded[0];
-        return format!("<point x=\"{x:.1}\" y=\"{y:.1}\" alt=\"{alt}\">{text}</point>");
+        return format!("<point x=\"{x:.1}\" y=\"{y:.1}\" alt=\"{alt_text}\">{label_text}</point>");
     }
-    rounded.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    rounded.sort_by(|a, b| (a.0 * 10000.0 + a.1).total_cmp(&(b.0 * 10000.0 + b.1)));
     let attrs: Vec<String> = rounded
         .iter()
         .enumerate()
         .map(|(i, (x, y))| format!("x{n}=\"{x:.1}\" y{n}=\"{y:.1}\"", n = i + 1))
         .collect();
-    format!("<points {} alt=\"{alt}\">{text}</points>", attrs.join(" "))
+    format!(
+        "<points {} alt=\"{alt_text}\">{label_text}</points>",
+        attrs.join(" ")
+    )
+}
+
+/// [`points_to_text`] with the texts XML-escaped (for labels we make up, e.g. synthetic data).
+pub fn format_points(points: &[Point], alt: &str, text: &str) -> String {
+    points_to_text(points, &escape(text), &escape(alt))
 }
 
 /// The alt text (and element text) of GraspMolmo's grasp points.

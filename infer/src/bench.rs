@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device};
 use graspmolmo_data::{Processor, RgbImage};
-use graspmolmo_model::{Config, Molmo};
+use graspmolmo_model::{Config, DecoderWeights, Molmo, WeightFormat};
 use graspmolmo_weights::SyntheticBackend;
 
 use crate::{inputs, Result};
@@ -18,11 +18,20 @@ pub const MID_CONFIG: &str = r#"{
   "layer_norm_type": "rms"
 }"#;
 
-/// A model with seeded synthetic weights for `cfg`.
-pub fn synthetic_model(cfg: &Config, dtype: DType, device: &Device) -> Result<Molmo> {
-    Ok(Molmo::new(
+/// A model with seeded synthetic weights for `cfg`, its decoder quantized if `format` says so.
+pub fn synthetic_model(
+    cfg: &Config,
+    format: impl Into<WeightFormat>,
+    device: &Device,
+) -> Result<Molmo> {
+    let format = format.into();
+    let w = format
+        .quantization
+        .map_or(DecoderWeights::Dense, DecoderWeights::Quantize);
+    Ok(Molmo::new_with(
         cfg,
-        SyntheticBackend::new(7, 0.02).var_builder(dtype, device),
+        SyntheticBackend::new(7, 0.02).var_builder(format.dtype, device),
+        &w,
     )?)
 }
 

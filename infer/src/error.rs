@@ -28,7 +28,11 @@ impl InferError {
             | InferError::Argument { .. }
             | InferError::Match(_) => 2,
             InferError::Model(
-                M::Config { .. } | M::Weights(_) | M::Unsupported { .. } | M::TooLong { .. },
+                M::Config { .. }
+                | M::Weights(_)
+                | M::Unsupported { .. }
+                | M::FormatMismatch { .. }
+                | M::TooLong { .. },
             ) => 2,
             InferError::Model(M::Generation(_) | M::EmptyPrompt) => 2,
             InferError::Propose(p) => {

@@ -50,10 +50,10 @@ enum Command {
     /// Execute a prediction's chosen grasp on a Franka FR3: hand-eye calibration to the base frame,
     /// a checked jerk-limited plan (pre-grasp, straight approach, close, lift), run on the arm, logged to MCAP.
     #[command(
-        after_help = "Nothing moves unless every check passes (reachability, joint limits, velocity/acceleration/jerk at 1 kHz, workspace box with the table top as floor, hand collisions with the depth cloud). Exit codes: 0 done, 1 failure, 2 bad input, 4 plan refused by a safety check (nothing moved). Open the log in Foxglove Studio (File > Open local file)."
+        after_help = "Nothing moves unless every check passes (reachability, joint limits, velocity/acceleration/jerk at 1 kHz, workspace box with the table top as floor, hand collisions with the depth cloud). --robot fr3 --host ADDR drives a Franka FR3 over FCI (franka-rs): the plan starts at the measured joints, is printed, and needs --yes or a typed yes. Exit codes: 0 done and the object grasped, 1 failure, 2 bad input (also a protocol/version mismatch, found before anything moves), 3 done but the hand closed on nothing (empty grasp), 4 plan refused by a safety check (nothing moved), 5 the robot stopped the motion (a reflex or a lost connection; see the flags, then `graspmolmo robot recover`). Open the log in Foxglove Studio (File > Open local file)."
     )]
     Execute(cli::robot::ExecuteArgs),
-    /// FR3 kinematics.
+    /// FR3 kinematics (fk, ik) and the arm itself (state, home, gripper, recover; --robot fr3 --host ADDR).
     #[command(subcommand)]
     Robot(cli::robot::RobotCommand),
     /// Regenerate the procedural sample scene (rgb.png, depth.png, intrinsics.json, grasps.npy, camera_pose.json).
@@ -61,6 +61,16 @@ enum Command {
     /// Pick the candidate grasp whose grasp point projects nearest a pixel (GraspMolmo's matcher).
     #[command(after_help = EXIT_CODES)]
     Match(cli::matching::MatchCmd),
+    /// Serve the model over HTTP: loaded once, one worker, a bounded queue (POST /v1/predict,
+    /// /v1/propose, /v1/plan; GET /v1/model, /healthz, /metrics).
+    #[command(
+        after_help = "Binds 127.0.0.1:8080 unless told otherwise. Answers: 400 a malformed request (the JSON error names the field), 401 no or wrong bearer token (with --token-file), 413 a body over --max-body, 501 proposing without a proposer checkpoint, 503 queue full or the model still loading (with Retry-After), 504 no answer within --request-timeout (the work is dropped). SIGTERM or Ctrl-C: stop accepting, finish what is in flight, exit 0. Exit codes: 0 stopped cleanly, 1 failure, 2 bad input (the address, the model, the token file)."
+    )]
+    Serve(cli::serve::ServeCmd),
+    /// Write a copy of a model with its decoder weight-only quantized (q8 or q4), loadable with
+    /// --model like the original.
+    #[command(after_help = EXIT_CODES)]
+    Quantize(cli::quantize::QuantizeCmd),
     /// Benchmarks, printed as tables.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -98,6 +108,8 @@ fn run(command: Command) -> anyhow::Result<u8> {
         Command::Robot(c) => c.run(),
         Command::SampleScene(c) => c.run(),
         Command::Match(c) => c.run(),
+        Command::Serve(c) => c.run(),
+        Command::Quantize(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::Eval(c) => c.run(),
     }

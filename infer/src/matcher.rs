@@ -45,7 +45,7 @@ pub struct MatchOptions {
 }
 
 /// One candidate's grasp point and how it compares with the predicted pixel.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CandidateMatch {
     pub index: usize,
     /// Camera-frame grasp point (a cloud point).
@@ -62,7 +62,7 @@ pub struct CandidateMatch {
 }
 
 /// Something implausible about a match's inputs (the match itself is still exact).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum MatchWarning {
     /// No candidate's finger volume holds a cloud point, and every candidate's nearest cloud

@@ -3,12 +3,14 @@
 //! answer, parse the grasp description and point, and match the point to a candidate. Several
 //! tasks about one frame share one vision encoding.
 
-use candle_core::{DType, Device};
+use std::time::{Duration, Instant};
+
+use candle_core::Device;
 use graspmolmo_data::points::grasp_description;
 use graspmolmo_data::{
     parse_point, CameraFromGrasp, Intrinsics, PointCloud, PointParse, PromptTemplate, RgbImage,
 };
-use graspmolmo_model::GenerationConfig;
+use graspmolmo_model::{GenerationConfig, WeightFormat};
 use graspmolmo_weights::hub::{resolve, ModelSource};
 
 use crate::matcher::{
@@ -39,7 +41,7 @@ impl Default for PredictOptions {
 }
 
 /// What the matcher made of the answer.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum Outcome {
     /// A candidate was chosen: its index, its camera-frame pose (4x4 row-major), the ranking,
@@ -54,8 +56,24 @@ pub enum Outcome {
     NoPoint { raw_text: String, reason: String },
 }
 
-/// One task's prediction.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+/// Where a prediction's time went, in milliseconds. `vision_ms` is the one image encoding that
+/// every task of a frame shares (the same value in each); `queue_ms` is the wait in a server's
+/// queue (absent in-process).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Timings {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queue_ms: Option<f64>,
+    /// Contact-GraspNet's time when a server proposed the candidates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub propose_ms: Option<f64>,
+    pub vision_ms: f64,
+    pub prefill_ms: f64,
+    pub decode_ms: f64,
+    pub match_ms: f64,
+}
+
+/// One task's prediction. Equality compares the answer, not its measured `timings`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Prediction {
     pub task: String,
     pub prompt: String,
@@ -66,6 +84,31 @@ pub struct Prediction {
     /// The predicted point (0-100 and pixels of the RGB image).
     pub point: Option<PointOut>,
     pub outcome: Outcome,
+    /// Measured, so never part of an answer's equality.
+    #[serde(default)]
+    pub timings: Timings,
+}
+
+impl PartialEq for Prediction {
+    fn eq(&self, o: &Self) -> bool {
+        (
+            &self.task,
+            &self.prompt,
+            &self.text,
+            &self.token_ids,
+            &self.description,
+            &self.point,
+            &self.outcome,
+        ) == (
+            &o.task,
+            &o.prompt,
+            &o.text,
+            &o.token_ids,
+            &o.description,
+            &o.point,
+            &o.outcome,
+        )
+    }
 }
 
 impl Prediction {
@@ -113,13 +156,13 @@ impl GraspPredictor {
     /// Resolves the model (hub id or folder) and loads it.
     pub fn load(
         source: &ModelSource,
-        dtype: DType,
+        format: impl Into<WeightFormat>,
         device: &Device,
         options: PredictOptions,
     ) -> Result<Self> {
         let dir = resolve(source)?;
         Ok(Self {
-            runner: MolmoRunner::from_dir(&dir, dtype, device)?,
+            runner: MolmoRunner::from_dir(&dir, format, device)?,
             options,
         })
     }
@@ -141,6 +184,31 @@ impl GraspPredictor {
         frame: FrameRef<'_>,
         tasks: &[&str],
         candidates: &[&[CameraFromGrasp]],
+    ) -> Result<Vec<Prediction>> {
+        self.predict_many_until(frame, tasks, candidates, &|| false)
+    }
+
+    /// [`predict_many`](Self::predict_many) that stops with `ModelError::Cancelled` once
+    /// `cancelled` answers true (asked before the image encoding and every forward pass).
+    pub fn predict_many_until(
+        &self,
+        frame: FrameRef<'_>,
+        tasks: &[&str],
+        candidates: &[&[CameraFromGrasp]],
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Vec<Prediction>> {
+        self.predict_many_with(frame, tasks, candidates, &self.options, cancelled)
+    }
+
+    /// [`predict_many_until`](Self::predict_many_until) with other settings than the loaded
+    /// ones (a service answering requests that each bring their own).
+    pub fn predict_many_with(
+        &self,
+        frame: FrameRef<'_>,
+        tasks: &[&str],
+        candidates: &[&[CameraFromGrasp]],
+        options: &PredictOptions,
+        cancelled: &dyn Fn() -> bool,
     ) -> Result<Vec<Prediction>> {
         if tasks.is_empty() {
             return Err(InferError::Argument {
@@ -165,18 +233,23 @@ impl GraspPredictor {
             check_candidates(set)?;
         }
         // Everything that can fail on the inputs fails before the model runs.
+        let t_match = Instant::now();
         let index = CloudIndex::build(frame.cloud)?;
+        let index_ms = ms(t_match.elapsed());
+        if cancelled() {
+            return Err(graspmolmo_model::ModelError::Cancelled { tokens: 0 }.into());
+        }
+        let t_vision = Instant::now();
         let (prepared, encoded) = self.runner.encode(frame.rgb)?;
-        let prompts: Vec<String> = tasks
-            .iter()
-            .map(|t| self.options.template.render(t))
-            .collect();
+        let vision_ms = ms(t_vision.elapsed());
+        let prompts: Vec<String> = tasks.iter().map(|t| options.template.render(t)).collect();
         let prompt_refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
-        let outputs = self.runner.generate_many(
+        let outputs = self.runner.generate_many_until(
             &prepared,
             &encoded,
             &prompt_refs,
-            &self.options.generation,
+            &options.generation,
+            cancelled,
         )?;
         let (w, h) = (frame.rgb.width, frame.rgb.height);
         tasks
@@ -186,6 +259,7 @@ impl GraspPredictor {
             .enumerate()
             .map(|(i, ((task, prompt), out))| {
                 let set = candidates[if candidates.len() == 1 { 0 } else { i }];
+                let t_match = Instant::now();
                 let parsed = parse_point(&out.text);
                 let (point, outcome) = match &parsed {
                     PointParse::Found { point, .. } => {
@@ -195,7 +269,7 @@ impl GraspPredictor {
                             frame.intrinsics,
                             set,
                             [u, v],
-                            &self.options.matching,
+                            &options.matching,
                         )?;
                         let pose = set[m.chosen].m;
                         (
@@ -220,7 +294,17 @@ impl GraspPredictor {
                         },
                     ),
                 };
+                let timings = Timings {
+                    queue_ms: None,
+                    propose_ms: None,
+                    vision_ms,
+                    prefill_ms: ms(out.prefill),
+                    decode_ms: ms(out.decode),
+                    // The cloud index is built once per frame; each task is charged for it.
+                    match_ms: index_ms + ms(t_match.elapsed()),
+                };
                 Ok(Prediction {
+                    timings,
                     task: task.to_string(),
                     prompt,
                     description: grasp_description(&out.text),
@@ -232,6 +316,10 @@ impl GraspPredictor {
             })
             .collect()
     }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
 }
 
 fn no_point_reason(p: &PointParse) -> String {

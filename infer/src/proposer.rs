@@ -365,6 +365,33 @@ pub struct FileProposer {
     pub convention: GraspConvention,
 }
 
+impl FileProposer {
+    /// Grasps as read from a file ("camera from <file frame>") relabelled per the declared frame
+    /// (world-frame grasps need `world_from_camera`) and gripper convention.
+    pub fn convert(
+        raw: &[CameraFromGrasp],
+        world_from_camera: Option<&WorldFromCamera>,
+        convention: GraspConvention,
+    ) -> Vec<CameraFromGrasp> {
+        raw.iter()
+            .map(|g| {
+                let g = match convention {
+                    GraspConvention::Acronym => *g,
+                    GraspConvention::TaskGrasp => {
+                        from_taskgrasp(&g.relabel::<Camera, TaskGraspFrame>())
+                    }
+                };
+                match world_from_camera {
+                    Some(wc) => {
+                        world_to_camera(wc, &g.relabel::<World, graspmolmo_data::geometry::Grasp>())
+                    }
+                    None => g,
+                }
+            })
+            .collect()
+    }
+}
+
 impl GraspProposer for FileProposer {
     fn name(&self) -> &str {
         "file"
@@ -390,30 +417,16 @@ impl GraspProposer for FileProposer {
             }
             None => vec![1.0; raw.len()],
         };
-        let mut out: Vec<Proposal> = raw
-            .iter()
+        let poses = Self::convert(&raw, self.world_from_camera.as_ref(), self.convention);
+        let mut out: Vec<Proposal> = poses
+            .into_iter()
             .zip(&conf)
             .enumerate()
-            .map(|(i, (g, &c))| {
-                // Read as "camera from <file frame>" then relabel per the declared frame/convention.
-                let g = match self.convention {
-                    GraspConvention::Acronym => *g,
-                    GraspConvention::TaskGrasp => {
-                        from_taskgrasp(&g.relabel::<Camera, TaskGraspFrame>())
-                    }
-                };
-                let pose = match &self.world_from_camera {
-                    Some(wc) => {
-                        world_to_camera(wc, &g.relabel::<World, graspmolmo_data::geometry::Grasp>())
-                    }
-                    None => g,
-                };
-                Proposal {
-                    pose,
-                    confidence: c,
-                    width: 0.0,
-                    source_index: i,
-                }
+            .map(|(i, (pose, &c))| Proposal {
+                pose,
+                confidence: c,
+                width: 0.0,
+                source_index: i,
             })
             .collect();
         if self.confidences.is_some() {

@@ -1,16 +1,17 @@
 //! Molmo with its processor: load a model directory once, then answer prompts about images.
 
 use std::path::Path;
+use std::time::Duration;
 
-use candle_core::{DType, Device};
+use candle_core::Device;
 use graspmolmo_data::points::parse_points;
 use graspmolmo_data::{MolmoInputs, Processor, RgbImage};
-use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo};
+use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, WeightFormat};
 
 use crate::{inputs, Result};
 
 /// A point of the answer, in Molmo's 0-100 coordinates and, with an image, in its pixels.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PointOut {
     pub x: f64,
     pub y: f64,
@@ -19,12 +20,17 @@ pub struct PointOut {
 }
 
 /// What `generate` returns: the new token ids (a final stop token included), the decoded text
-/// (special tokens skipped) and the points it contains.
+/// (special tokens skipped) and the points it contains; `prefill` and `decode` are the model's
+/// times (not serialized).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct GenerateOutput {
     pub token_ids: Vec<u32>,
     pub text: String,
     pub points: Vec<PointOut>,
+    #[serde(skip)]
+    pub prefill: Duration,
+    #[serde(skip)]
+    pub decode: Duration,
 }
 
 /// A loaded model and the tokenizer/processor of its directory.
@@ -36,10 +42,10 @@ pub struct MolmoRunner {
 
 impl MolmoRunner {
     /// Loads `dir` (config.json, safetensors, tokenizer.json, preprocessor_config.json).
-    pub fn from_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
+    pub fn from_dir(dir: &Path, format: impl Into<WeightFormat>, device: &Device) -> Result<Self> {
         graspmolmo_weights::hub::check_model_dir(dir)?;
         let processor = Processor::from_dir(dir)?;
-        let model = Molmo::from_dir(dir, dtype, device)?;
+        let model = Molmo::from_dir(dir, format, device)?;
         Ok(Self { model, processor })
     }
 
@@ -69,7 +75,7 @@ impl MolmoRunner {
             None => {
                 let ids = self.processor.text_ids(prompt)?;
                 let gen = self.model.generate(&ids, None, cfg)?;
-                self.output(gen.tokens, None)
+                self.output(gen, None)
             }
         }
     }
@@ -82,21 +88,37 @@ impl MolmoRunner {
         prompts: &[&str],
         cfg: &GenerationConfig,
     ) -> Result<Vec<GenerateOutput>> {
+        self.generate_many_until(prepared, encoded, prompts, cfg, &|| false)
+    }
+
+    /// [`generate_many`](Self::generate_many), stopping with `ModelError::Cancelled` once
+    /// `cancelled` answers true (checked before every forward pass).
+    pub fn generate_many_until(
+        &self,
+        prepared: &MolmoInputs,
+        encoded: &EncodedImage,
+        prompts: &[&str],
+        cfg: &GenerationConfig,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Vec<GenerateOutput>> {
         let ids = prompts
             .iter()
             .map(|p| self.processor.with_prompt(prepared, p))
             .collect::<graspmolmo_data::Result<Vec<_>>>()?;
-        let gens = self.model.generate_many(&ids, Some(encoded), cfg)?;
+        let gens = self
+            .model
+            .generate_many_until(&ids, Some(encoded), cfg, cancelled)?;
         gens.into_iter()
-            .map(|g| self.output(g.tokens, Some(prepared.image_size)))
+            .map(|g| self.output(g, Some(prepared.image_size)))
             .collect()
     }
 
     fn output(
         &self,
-        token_ids: Vec<u32>,
+        gen: graspmolmo_model::Generation,
         image_size: Option<(usize, usize)>,
     ) -> Result<GenerateOutput> {
+        let token_ids = gen.tokens;
         let text = self.processor.tokenizer.decode(&token_ids, true)?;
         let points = parse_points(&text)
             .into_iter()
@@ -113,6 +135,8 @@ impl MolmoRunner {
             token_ids,
             text,
             points,
+            prefill: gen.prefill,
+            decode: gen.decode,
         })
     }
 }

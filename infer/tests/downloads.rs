@@ -207,5 +207,11 @@ fn hub_download_trusts_ssl_cert_file_and_fills_the_python_cache_layout() {
         "{}",
         String::from_utf8_lossy(&again.stderr)
     );
-    assert_eq!(again.stdout, out.stdout);
+    // The same answer; only the measured timings differ.
+    let untimed = |stdout: &[u8]| {
+        let mut v: serde_json::Value = serde_json::from_slice(stdout).unwrap();
+        v.as_object_mut().unwrap().remove("timings");
+        v
+    };
+    assert_eq!(untimed(&again.stdout), untimed(&out.stdout));
 }

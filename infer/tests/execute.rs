@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
-use graspmolmo_tests::{fixture, proposer_checkpoint, sample_scene as scene};
+use graspmolmo_tests::{fixture, proposer_checkpoint, read_mcap, sample_scene as scene};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
@@ -73,23 +73,9 @@ fn execute_runs_the_demo_prediction_and_logs_a_readable_episode() {
         .map(|n| n - 1)
         .sum();
 
-    let bytes = std::fs::read(&log).unwrap();
     let mut counts: BTreeMap<(String, String), u64> = BTreeMap::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        let s = m
-            .channel
-            .schema
-            .as_ref()
-            .expect("every channel has a schema");
-        assert_eq!(
-            (s.encoding.as_str(), m.channel.message_encoding.as_str()),
-            ("jsonschema", "json")
-        );
-        let _: serde_json::Value = serde_json::from_slice(&m.data).expect("JSON message");
-        *counts
-            .entry((m.channel.topic.clone(), s.name.clone()))
-            .or_default() += 1;
+    for m in read_mcap(&log) {
+        *counts.entry((m.topic, m.schema)).or_default() += 1;
     }
     let c = |t: &str, s: &str| {
         counts

@@ -110,18 +110,9 @@ fn pointer_case() -> serde_json::Value {
         .clone()
 }
 
-#[test]
-fn predict_by_repo_id_from_the_hub_cache_offline() {
-    let case = pointer_case();
-    let scene = Scene::new();
-    let home = hub_cache(&fixture("molmo-tiny-pointer"));
-    let out = scene
-        .predict("allenai/GraspMolmo", case["task"].as_str().unwrap())
-        .env("HF_HOME", home.path())
-        .env_remove("HF_HUB_CACHE")
-        .env("HF_HUB_OFFLINE", "1")
-        .output()
-        .unwrap();
+/// `out` (predict --json) is the pointer fixture's reference answer for `case`: text, tokens,
+/// description, point, pixel and the matcher's grasp.
+fn assert_reference_answer(scene: &Scene, out: &std::process::Output, case: &serde_json::Value) {
     assert!(
         out.status.success(),
         "{}",
@@ -182,6 +173,130 @@ fn predict_by_repo_id_from_the_hub_cache_offline() {
         independent.chosen
     );
     assert_eq!(p["outcome"]["index"], case["grasp_match"]["grasp_idx"]);
+}
+
+#[test]
+fn predict_by_repo_id_from_the_hub_cache_offline() {
+    let case = pointer_case();
+    let scene = Scene::new();
+    let home = hub_cache(&fixture("molmo-tiny-pointer"));
+    let out = scene
+        .predict("allenai/GraspMolmo", case["task"].as_str().unwrap())
+        .env("HF_HOME", home.path())
+        .env_remove("HF_HUB_CACHE")
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert_reference_answer(&scene, &out, &case);
+}
+
+/// `graspmolmo quantize --model MODEL --to TO --out OUT`.
+fn quantize(model: &Path, to: &str, out: &Path) -> Command {
+    let mut c = bin();
+    c.arg("quantize").arg("--model").arg(model);
+    c.args(["--to", to]).arg("--out").arg(out);
+    c
+}
+
+/// The pointer fixture's answer is unchanged with the weights in bf16 and with a q8 or q4
+/// decoder, quantized while loading (`--dtype`) or read from a `quantize` folder.
+#[test]
+fn the_pointer_answer_is_unchanged_in_bf16_q8_and_q4() {
+    let case = pointer_case();
+    let task = case["task"].as_str().unwrap();
+    let scene = Scene::new();
+    let model = fixture("molmo-tiny-pointer");
+    let model = model.to_str().unwrap();
+    for dtype in ["bf16", "q8", "q4"] {
+        let out = scene
+            .predict(model, task)
+            .args(["--dtype", dtype])
+            .output()
+            .unwrap();
+        assert_reference_answer(&scene, &out, &case);
+    }
+    for to in ["q8", "q4"] {
+        let dir = scene.path(&format!("pointer-{to}"));
+        let o = quantize(Path::new(model), to, &dir)
+            .arg("--json")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let quantized = if to == "q8" { "Q8_0" } else { "Q4_0" };
+        assert!(
+            report["tensors"][quantized].as_u64().unwrap() >= 2,
+            "{report}"
+        );
+        assert!(dir.join("model.gguf").is_file() && dir.join("tokenizer.json").is_file());
+        assert!(!dir.join("model.safetensors").exists());
+        let out = scene.predict(dir.to_str().unwrap(), task).output().unwrap();
+        assert_reference_answer(&scene, &out, &case);
+    }
+}
+
+/// A quantized folder is validated like any checkpoint: another quantization than the stored
+/// one, a truncated file and a config that does not match are typed errors (exit 2) naming what
+/// is wrong; an existing --out is refused.
+#[test]
+fn quantized_folders_are_validated() {
+    let scene = Scene::new();
+    let model = fixture("molmo-tiny-pointer");
+    let q8 = scene.path("q8");
+    let o = quantize(&model, "q8", &q8).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run = |dir: &Path, extra: &[&str]| {
+        let o = scene
+            .predict(dir.to_str().unwrap(), "pour me some tea")
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run(&q8, &["--dtype", "q4"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("holds q8 weights") && err.contains("q4"),
+        "{err}"
+    );
+
+    let copy = |name: &str| {
+        let d = scene.path(name);
+        std::fs::create_dir(&d).unwrap();
+        for e in std::fs::read_dir(&q8).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), d.join(e.file_name())).unwrap();
+        }
+        d
+    };
+    let cut = copy("cut");
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(cut.join("model.gguf"))
+        .unwrap();
+    let len = f.metadata().unwrap().len();
+    f.set_len(len * 2 / 3).unwrap();
+    let (code, err) = run(&cut, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("truncated: tensor model."), "{err}");
+
+    let fewer = copy("fewer-layers");
+    let cfg = std::fs::read_to_string(fewer.join("config.json")).unwrap();
+    let cfg = cfg.replace("\"num_hidden_layers\": 2", "\"num_hidden_layers\": 1");
+    std::fs::write(fewer.join("config.json"), cfg).unwrap();
+    let (code, err) = run(&fewer, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("unexpected tensor model.transformer.blocks.1.att_proj.weight"),
+        "{err}"
+    );
+
+    let o = quantize(&model, "q4", &q8).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
 }
 
 #[test]

@@ -10,3 +10,19 @@ pub fn keep_freed_memory() {
     // SAFETY: setting an allocator option is thread-safe and only changes when memory is purged.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
+
+/// Lets mimalloc return freed memory to the OS `delay_ms` after it was freed (a long-running
+/// service goes back to its idle footprint between requests, while one request's many
+/// intermediates are still reused). Overrides [`keep_freed_memory`].
+pub fn purge_freed_memory_after(delay_ms: i64) {
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: as in `keep_freed_memory`.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, delay_ms.max(0) as _) };
+}
+
+/// Returns the calling thread's freed memory, and that of exited threads, to the OS now (a
+/// service calls it periodically while idle).
+pub fn collect_freed_memory() {
+    // SAFETY: mi_collect only walks the allocator's own free lists.
+    unsafe { libmimalloc_sys::mi_collect(true) };
+}

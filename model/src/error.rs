@@ -38,6 +38,8 @@ pub enum ModelError {
     EmptyPrompt,
     #[error("invalid generation setting: {0}")]
     Generation(String),
+    #[error("generation was cancelled after {tokens} tokens")]
+    Cancelled { tokens: usize },
     #[error("point {index} of the cloud is not finite (NaN or infinite coordinates); drop such points first")]
     NonFinitePoint { index: usize },
     #[error(
@@ -46,6 +48,12 @@ pub enum ModelError {
     TooFewPoints { found: usize, needed: usize },
     #[error("invalid sampling: {0}")]
     Sampling(String),
+    #[error("{path} holds {stored} weights, but {requested} was asked for (pass --dtype {stored}, or quantize the dense checkpoint again)")]
+    FormatMismatch {
+        path: PathBuf,
+        stored: String,
+        requested: String,
+    },
     #[error(transparent)]
     Weights(#[from] graspmolmo_weights::WeightsError),
     #[error("tensor computation failed: {0}")]

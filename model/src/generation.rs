@@ -1,6 +1,8 @@
 //! Token generation: greedy or temperature/top-p sampling with a seed, stopping on a stop token
 //! (151643 `<|endoftext|>`) or after `max_new_tokens`; the image is encoded once at prefill.
 
+use std::time::{Duration, Instant};
+
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 use crate::{EncodedImage, ModelError, Molmo, Result};
@@ -45,11 +47,14 @@ pub enum StopReason {
     MaxNewTokens,
 }
 
-/// New tokens (a generated stop token included) and why generation ended.
+/// New tokens (a generated stop token included), why generation ended, and where the time went:
+/// `prefill` is the forward pass over the prompt (the image already encoded), `decode` the rest.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Generation {
     pub tokens: Vec<u32>,
     pub stop: StopReason,
+    pub prefill: Duration,
+    pub decode: Duration,
 }
 
 /// Index of the first maximum; NaN never wins.
@@ -130,6 +135,18 @@ impl Molmo {
         image: Option<&EncodedImage>,
         cfg: &GenerationConfig,
     ) -> Result<Generation> {
+        self.generate_until(prompt, image, cfg, &|| false)
+    }
+
+    /// [`generate`](Self::generate) that asks `cancelled` before every forward pass and stops
+    /// with [`ModelError::Cancelled`] when it answers true (a service dropping abandoned work).
+    pub fn generate_until(
+        &self,
+        prompt: &[u32],
+        image: Option<&EncodedImage>,
+        cfg: &GenerationConfig,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Generation> {
         cfg.check()?;
         let mut rng = match cfg.sampling {
             Sampling::TopP { seed, .. } => StdRng::seed_from_u64(seed),
@@ -137,13 +154,29 @@ impl Molmo {
         };
         let mut cache = self.new_cache();
         let mut tokens = Vec::new();
-        if cfg.max_new_tokens == 0 {
-            return Ok(Generation {
+        let done = |tokens: Vec<u32>, stop, prefill, decode| {
+            Ok(Generation {
                 tokens,
-                stop: StopReason::MaxNewTokens,
-            });
+                stop,
+                prefill,
+                decode,
+            })
+        };
+        if cfg.max_new_tokens == 0 {
+            return done(
+                tokens,
+                StopReason::MaxNewTokens,
+                Duration::ZERO,
+                Duration::ZERO,
+            );
         }
+        if cancelled() {
+            return Err(ModelError::Cancelled { tokens: 0 });
+        }
+        let t = Instant::now();
         let mut logits = self.forward(&[prompt.to_vec()], image, &mut cache)?;
+        let prefill = t.elapsed();
+        let t = Instant::now();
         loop {
             let row: Vec<f32> = logits.squeeze(0)?.to_vec1()?;
             let next = match cfg.sampling {
@@ -154,15 +187,14 @@ impl Molmo {
             };
             tokens.push(next);
             if cfg.stop_tokens.contains(&next) {
-                return Ok(Generation {
-                    tokens,
-                    stop: StopReason::StopToken,
-                });
+                return done(tokens, StopReason::StopToken, prefill, t.elapsed());
             }
             if tokens.len() >= cfg.max_new_tokens {
-                return Ok(Generation {
-                    tokens,
-                    stop: StopReason::MaxNewTokens,
+                return done(tokens, StopReason::MaxNewTokens, prefill, t.elapsed());
+            }
+            if cancelled() {
+                return Err(ModelError::Cancelled {
+                    tokens: tokens.len(),
                 });
             }
             logits = self.forward(&[vec![next]], None, &mut cache)?;
@@ -177,9 +209,20 @@ impl Molmo {
         image: Option<&EncodedImage>,
         cfg: &GenerationConfig,
     ) -> Result<Vec<Generation>> {
+        self.generate_many_until(prompts, image, cfg, &|| false)
+    }
+
+    /// [`generate_many`](Self::generate_many) with the cancellation of [`generate_until`](Self::generate_until).
+    pub fn generate_many_until(
+        &self,
+        prompts: &[Vec<u32>],
+        image: Option<&EncodedImage>,
+        cfg: &GenerationConfig,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Vec<Generation>> {
         prompts
             .iter()
-            .map(|p| self.generate(p, image, cfg))
+            .map(|p| self.generate_until(p, image, cfg, cancelled))
             .collect()
     }
 }

@@ -1,6 +1,7 @@
 //! Neural networks of GraspMolmo in candle: Molmo (CLIP vision tower, 2x2 attention pooling,
 //! SwiGLU projector, Qwen2-shaped decoder with a KV cache) and its generation loop, and the
-//! Contact-GraspNet grasp proposer (PointNet++ with its point-set operations).
+//! Contact-GraspNet grasp proposer (PointNet++ with its point-set operations). The decoder can
+//! hold weight-only quantized matrices (GGUF block formats, [`quantized`]).
 //! No file formats or CLI here: weights come through a candle `VarBuilder` (see `graspmolmo-weights`).
 
 mod alloc;
@@ -11,13 +12,15 @@ pub mod loading;
 pub mod molmo;
 mod ops;
 pub mod point_ops;
+pub mod quantized;
 
-pub use alloc::keep_freed_memory;
+pub use alloc::{collect_freed_memory, keep_freed_memory, purge_freed_memory_after};
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
 pub use ops::AutogradScope;
+pub use quantized::{DecoderWeights, Quantization, WeightFormat};
 
 pub type Result<T> = std::result::Result<T, ModelError>;
 

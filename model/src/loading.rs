@@ -1,14 +1,21 @@
 //! Opening checkpoints: a Molmo model directory (config, validation against the module tree,
-//! build) and the Contact-GraspNet torch checkpoint.
+//! build; safetensors or a quantized folder's GGUF), quantizing one, and the Contact-GraspNet
+//! torch checkpoint.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
+use std::sync::Arc;
 
+use candle_core::quantized::{GgmlDType, QTensor};
 use candle_core::{DType, Device};
-use graspmolmo_weights::{Checkpoint, Mismatch, ShapeRecorder, TensorSpec, WeightsError};
+use graspmolmo_weights::gguf::{GgufCheckpoint, QUANTIZATION_KEY, QUANTIZED_FILE};
+use graspmolmo_weights::{Checkpoint, ShapeRecorder, TensorSpec, WeightsError};
 
 use crate::contact_graspnet::is_unused_tensor;
-use crate::{CgnConfig, Config, ContactGraspNet, Molmo, Result};
+use crate::{
+    CgnConfig, Config, ContactGraspNet, DecoderWeights, ModelError, Molmo, Quantization, Result,
+    WeightFormat,
+};
 
 /// Every tensor the module tree for `cfg` asks for, in request order, without allocating weights.
 pub fn expected_tensors(cfg: &Config) -> Result<Vec<TensorSpec>> {
@@ -18,25 +25,125 @@ pub fn expected_tensors(cfg: &Config) -> Result<Vec<TensorSpec>> {
 }
 
 impl Molmo {
-    /// Loads `dir/config.json` and the checkpoint beside it, validates every tensor name and
-    /// shape before building, and converts the weights to `dtype` on `device`.
-    pub fn from_dir(dir: impl AsRef<Path>, dtype: DType, device: &Device) -> Result<Self> {
+    /// Loads `dir/config.json` and the checkpoint beside it (`model.gguf` of a quantized folder,
+    /// else the safetensors), validates every tensor name and shape before building, and holds
+    /// the weights as `format` says (a float dtype; a quantization applied while loading).
+    pub fn from_dir(
+        dir: impl AsRef<Path>,
+        format: impl Into<WeightFormat>,
+        device: &Device,
+    ) -> Result<Self> {
         let dir = dir.as_ref();
         let cfg = Config::from_file(dir.join("config.json"))?;
+        let gguf = dir.join(QUANTIZED_FILE);
+        if gguf.is_file() {
+            return Self::from_gguf(&cfg, &gguf, format.into(), device);
+        }
         let ckpt = Checkpoint::open(dir)?;
-        Self::from_checkpoint(&cfg, ckpt, dtype, device)
+        Self::from_checkpoint(&cfg, ckpt, format, device)
     }
 
     /// Validates `ckpt` against `cfg` (one error listing every problem), then builds the model.
     pub fn from_checkpoint(
         cfg: &Config,
         ckpt: Checkpoint,
-        dtype: DType,
+        format: impl Into<WeightFormat>,
         device: &Device,
     ) -> Result<Self> {
+        let format = format.into();
         ckpt.validate(&expected_tensors(cfg)?)?;
-        Molmo::new(cfg, ckpt.into_var_builder(dtype, device))
+        let w = format
+            .quantization
+            .map_or(DecoderWeights::Dense, DecoderWeights::Quantize);
+        Molmo::new_with(cfg, ckpt.into_var_builder(format.dtype, device), &w)
     }
+
+    /// A quantized folder's GGUF file: names and shapes validated, the block-quantized matrices
+    /// kept as they are, the other tensors in `format.dtype`. Asking for another quantization
+    /// than the stored one is an error (re-quantize from the dense checkpoint instead).
+    pub fn from_gguf(
+        cfg: &Config,
+        path: &Path,
+        format: WeightFormat,
+        device: &Device,
+    ) -> Result<Self> {
+        let g = GgufCheckpoint::open(path)?;
+        g.validate(&expected_tensors(cfg)?)?;
+        let stored = g.metadata(QUANTIZATION_KEY).and_then(Quantization::parse);
+        if let Some(want) = format.quantization {
+            if stored != Some(want) {
+                return Err(ModelError::FormatMismatch {
+                    path: path.to_path_buf(),
+                    stored: stored.map_or("unquantized".to_string(), |q| q.to_string()),
+                    requested: want.to_string(),
+                });
+            }
+        }
+        let tensors = g.load(format.dtype, device)?;
+        let blocks = Arc::new(tensors.blocks);
+        let vb = candle_nn::VarBuilder::from_tensors(tensors.dense, format.dtype, device);
+        let weights = DecoderWeights::Stored {
+            tensors: blocks.clone(),
+            quantization: stored,
+        };
+        let model = Molmo::new_with(cfg, vb, &weights)?;
+        // Every block-quantized tensor must be one of the matrices the decoder reads as such.
+        let used: HashSet<String> = model
+            .quantized_tensors()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        if let Some(extra) = blocks.keys().find(|n| !used.contains(*n)) {
+            return Err(WeightsError::BadGguf {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "tensor {extra} is block-quantized ({:?}), but only decoder matrices may be",
+                    g.block_type(extra)
+                ),
+            }
+            .into());
+        }
+        Ok(model)
+    }
+}
+
+/// The tensors of a quantized copy of the dense model in `dir`, in the model's request order:
+/// decoder matrices in `q`'s block formats, everything else in its stored float dtype.
+pub fn quantize_dir(dir: &Path, q: Quantization) -> Result<Vec<(String, Arc<QTensor>)>> {
+    let cfg = Config::from_file(dir.join("config.json"))?;
+    let format = WeightFormat {
+        dtype: DType::F32,
+        quantization: Some(q),
+    };
+    let mut blocks: HashMap<String, Arc<QTensor>> =
+        Molmo::from_checkpoint(&cfg, Checkpoint::open(dir)?, format, &Device::Cpu)?
+            .quantized_tensors()
+            .into_iter()
+            .collect();
+    let ckpt = Checkpoint::open(dir)?;
+    let mut out = Vec::new();
+    for spec in expected_tensors(&cfg)? {
+        let qt = match blocks.remove(&spec.name) {
+            Some(q) => q,
+            None => {
+                let stored = ckpt.entry(&spec.name).map_or(DType::F32, |e| e.dtype);
+                let (dtype, block) = match stored {
+                    DType::BF16 => (DType::BF16, GgmlDType::BF16),
+                    DType::F16 => (DType::F16, GgmlDType::F16),
+                    _ => (DType::F32, GgmlDType::F32),
+                };
+                let t = ckpt.load(&spec.name, dtype, &Device::Cpu)?;
+                Arc::new(
+                    QTensor::quantize(&t, block).map_err(|source| WeightsError::Tensor {
+                        name: spec.name.clone(),
+                        source,
+                    })?,
+                )
+            }
+        };
+        out.push((spec.name, qt));
+    }
+    Ok(out)
 }
 
 /// Every tensor the Contact-GraspNet tree asks for, without allocating weights.
@@ -73,36 +180,9 @@ impl ContactGraspNet {
             .map(|(name, info)| (name.clone(), info.layout.shape().dims().to_vec()))
             .collect();
         let expected = cgn_expected_tensors(&cfg)?;
-        let mut problems = Vec::new();
-        let mut wanted = BTreeMap::new();
-        for spec in &expected {
-            wanted.insert(spec.name.clone(), spec.shape.clone());
-            match found.get(&spec.name) {
-                None => problems.push(Mismatch::Missing {
-                    name: spec.name.clone(),
-                    shape: spec.shape.clone(),
-                }),
-                Some(s) if *s != spec.shape => problems.push(Mismatch::WrongShape {
-                    name: spec.name.clone(),
-                    expected: spec.shape.clone(),
-                    found: s.clone(),
-                }),
-                _ => {}
-            }
-        }
-        for (name, shape) in &found {
-            if !wanted.contains_key(name) {
-                problems.push(Mismatch::Unexpected {
-                    name: name.clone(),
-                    shape: shape.clone(),
-                });
-            }
-        }
-        if !problems.is_empty() {
-            return Err(WeightsError::Mismatch(problems).into());
-        }
-        let mut tensors = HashMap::with_capacity(wanted.len());
-        for name in wanted.keys() {
+        graspmolmo_weights::check_against(&found, &expected)?;
+        let mut tensors = HashMap::with_capacity(expected.len());
+        for name in expected.iter().map(|s| &s.name) {
             let t = pth
                 .get(name)
                 .map_err(|e| corrupt(format!("cannot read tensor {name}: {e}")))?

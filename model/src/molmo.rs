@@ -10,6 +10,7 @@ use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use serde::Deserialize;
 
 use crate::ops::{differentiable, quick_gelu, softmax_last};
+use crate::quantized::{DecoderWeights, Proj, Quantization, WeightFormat};
 use crate::{ModelError, Result};
 
 // ------------------------------------------------------------------------------------------------
@@ -756,11 +757,11 @@ impl Rotary {
 #[derive(Debug, Clone)]
 struct DecoderBlock {
     attn_norm: RmsNorm,
-    att_proj: Linear,
-    attn_out: Linear,
+    att_proj: Proj,
+    attn_out: Proj,
     ff_norm: RmsNorm,
-    ff_proj: Linear,
-    ff_out: Linear,
+    ff_proj: Proj,
+    ff_out: Proj,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -768,22 +769,17 @@ struct DecoderBlock {
 }
 
 impl DecoderBlock {
-    fn new(cfg: &Config, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(cfg: &Config, vb: VarBuilder, w: &DecoderWeights) -> candle_core::Result<Self> {
         let h = cfg.hidden_size;
         let hd = cfg.head_dim();
         let qkv = (cfg.num_attention_heads + 2 * cfg.num_key_value_heads) * hd;
-        let att_proj = if cfg.qkv_bias {
-            linear(h, qkv, vb.pp("att_proj"))?
-        } else {
-            linear_no_bias(h, qkv, vb.pp("att_proj"))?
-        };
         Ok(Self {
             attn_norm: RmsNorm::new(h, cfg.layer_norm_eps, vb.pp("attn_norm"))?,
-            att_proj,
-            attn_out: linear_no_bias(h, h, vb.pp("attn_out"))?,
+            att_proj: Proj::new(h, qkv, cfg.qkv_bias, vb.pp("att_proj"), w, false)?,
+            attn_out: Proj::new(h, h, false, vb.pp("attn_out"), w, false)?,
             ff_norm: RmsNorm::new(h, cfg.layer_norm_eps, vb.pp("ff_norm"))?,
-            ff_proj: linear_no_bias(h, cfg.intermediate_size, vb.pp("ff_proj"))?,
-            ff_out: linear_no_bias(cfg.mlp_hidden(), h, vb.pp("ff_out"))?,
+            ff_proj: Proj::new(h, cfg.intermediate_size, false, vb.pp("ff_proj"), w, false)?,
+            ff_out: Proj::new(cfg.mlp_hidden(), h, false, vb.pp("ff_out"), w, false)?,
             heads: cfg.num_attention_heads,
             kv_heads: cfg.num_key_value_heads,
             head_dim: hd,
@@ -890,22 +886,28 @@ pub struct Molmo {
     new_embedding: Tensor,
     blocks: Vec<DecoderBlock>,
     ln_f: RmsNorm,
-    lm_head: Linear,
+    lm_head: Proj,
     rotary: Rotary,
     cfg: Config,
     device: Device,
     dtype: DType,
+    quantization: Option<Quantization>,
     vision_encodings: AtomicUsize,
 }
 
 impl Molmo {
     /// Builds the module tree, asking `vb` for every weight under the Hugging Face names.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Self::new_with(cfg, vb, &DecoderWeights::Dense)
+    }
+
+    /// [`Molmo::new`] with the decoder's matrices (blocks and LM head) taken from `w`.
+    pub fn new_with(cfg: &Config, vb: VarBuilder, w: &DecoderWeights) -> Result<Self> {
         let vb = vb.pp("model");
         let t = vb.pp("transformer");
         let h = cfg.hidden_size;
         let blocks = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderBlock::new(cfg, t.pp("blocks").pp(i)))
+            .map(|i| DecoderBlock::new(cfg, t.pp("blocks").pp(i), w))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             vision: VisionBackbone::new(cfg, vb.pp("vision_backbone"))?,
@@ -915,13 +917,40 @@ impl Molmo {
                 .get((cfg.additional_vocab_size, h), "new_embedding")?,
             blocks,
             ln_f: RmsNorm::new(h, cfg.layer_norm_eps, t.pp("ln_f"))?,
-            lm_head: linear_no_bias(h, cfg.vocab_size, t.pp("ff_out"))?,
+            lm_head: Proj::new(h, cfg.vocab_size, false, t.pp("ff_out"), w, true)?,
             rotary: Rotary::new(cfg, vb.device())?,
             cfg: cfg.clone(),
             device: vb.device().clone(),
             dtype: vb.dtype(),
+            quantization: w.quantization(),
             vision_encodings: AtomicUsize::new(0),
         })
+    }
+
+    /// The decoder's weight-only quantization, if any.
+    pub fn quantization(&self) -> Option<Quantization> {
+        self.quantization
+    }
+
+    /// The weight format: the dtype of the dense tensors and the decoder's quantization.
+    pub fn weight_format(&self) -> WeightFormat {
+        WeightFormat {
+            dtype: self.dtype,
+            quantization: self.quantization,
+        }
+    }
+
+    /// Every block-quantized matrix with its full tensor name (blocks, then the LM head).
+    pub fn quantized_tensors(
+        &self,
+    ) -> Vec<(String, std::sync::Arc<candle_core::quantized::QTensor>)> {
+        self.blocks
+            .iter()
+            .flat_map(|b| [&b.att_proj, &b.attn_out, &b.ff_proj, &b.ff_out])
+            .chain([&self.lm_head])
+            .filter_map(|p| p.qtensor())
+            .map(|(name, q)| (name.to_string(), q.clone()))
+            .collect()
     }
 
     pub fn config(&self) -> &Config {
@@ -1140,9 +1169,17 @@ impl Molmo {
         Ok((self.ln_f.forward(&x)?, inputs))
     }
 
-    /// The output head's weight [vocab, hidden] (the trainer differentiates the head itself).
-    pub fn lm_head_weight(&self) -> &Tensor {
-        self.lm_head.weight()
+    /// The output head's weight [vocab, hidden] (the trainer differentiates the head itself);
+    /// an error for a quantized head, which cannot be trained.
+    pub fn lm_head_weight(&self) -> Result<&Tensor> {
+        match &self.lm_head {
+            Proj::Dense(l) => Ok(l.weight()),
+            Proj::Quantized { .. } => Err(ModelError::Unsupported {
+                field: "lm_head",
+                value: self.weight_format().name(),
+                why: "a quantized output head cannot be trained; load the dense checkpoint",
+            }),
+        }
     }
 
     /// Output-head logits of hidden states [B, L, hidden] -> [B, L, vocab] (f32).

@@ -72,6 +72,12 @@ fn fused(x: &Tensor) -> bool {
 /// Softmax over the last axis: candle's fused kernel, or under [`AutogradScope`] our fused CPU op
 /// with a backward pass (the composed ops elsewhere).
 pub(crate) fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
+    // Half-precision inputs: exponentials and the row sum in f32 (a bf16 sum over hundreds of
+    // keys loses most of its 8 mantissa bits), the result back in the input's dtype.
+    let dtype = x.dtype();
+    if matches!(dtype, DType::BF16 | DType::F16) {
+        return softmax_last(&x.to_dtype(DType::F32)?)?.to_dtype(dtype);
+    }
     if !differentiable() {
         return candle_nn::ops::softmax_last_dim(x);
     }

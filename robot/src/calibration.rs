@@ -68,12 +68,20 @@ pub fn matrix(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
 
 impl HandEye {
     pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| RobotError::Input {
+            what: "calibration",
+            why: format!("{}: {e}", path.display()),
+        })?;
+        Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Parses the file format above; `source` (a path, or a request field) prefixes errors.
+    pub fn from_json(text: &str, source: &str) -> Result<Self> {
         let bad = |why: String| RobotError::Input {
             what: "calibration",
-            why: format!("{}: {why}", path.display()),
+            why: format!("{source}: {why}"),
         };
-        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-        let f: File = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let f: File = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         let named = |e: RobotError| bad(e.to_string());
         Ok(match f {
             File::EyeToHand { base_from_camera } => HandEye::EyeToHand {

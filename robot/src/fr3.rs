@@ -30,7 +30,57 @@ pub struct JointLimits {
     pub velocity: Joints,
     pub acceleration: Joints,
     pub jerk: Joints,
+    /// The FR3's position-based velocity limits: near the end of a joint's range the
+    /// controller allows less than `velocity` (absent: `velocity` everywhere).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity_curves: Option<[VelocityCurve; DOF]>,
 }
+
+/// One joint's position-based velocity limit (libfranka's
+/// `<position_based_velocity_limits>` of the FR3 URDF): moving towards `upper` at `q` the robot
+/// allows `-offset + sqrt(2 deceleration (upper - q))` rad/s, and likewise towards `lower`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VelocityCurve {
+    pub offset: f64,
+    pub deceleration: f64,
+    pub lower: f64,
+    pub upper: f64,
+}
+
+impl VelocityCurve {
+    /// The fastest allowed speed (rad/s, >= 0) at `q`, moving up (`positive`) or down.
+    pub fn bound(&self, q: f64, positive: bool) -> f64 {
+        let room = if positive {
+            self.upper - q
+        } else {
+            q - self.lower
+        };
+        (-self.offset + (2.0 * self.deceleration * room.max(0.0)).sqrt()).max(0.0)
+    }
+}
+
+/// libfranka's FR3 curves (`computeUpperLimitsJointVelocity` / `...Lower...`, franka-rs
+/// `rate_limiting::joint`): `offset`, `deceleration`, then the range the curve is anchored at.
+const FR3_VELOCITY_CURVES: [VelocityCurve; DOF] = {
+    const fn c(offset: f64, twice_decel: f64, lower: f64, upper: f64) -> VelocityCurve {
+        VelocityCurve {
+            offset,
+            deceleration: twice_decel / 2.0,
+            lower,
+            upper,
+        }
+    }
+    [
+        c(0.30, 12.0, -2.7501, 2.7501),
+        c(0.20, 5.17, -1.7918, 1.7918),
+        c(0.20, 7.00, -2.9065, 2.9065),
+        c(0.30, 8.00, -3.0481, -0.1458),
+        c(0.35, 34.0, -2.8101, 2.8101),
+        c(0.35, 11.0, 0.54092, 4.5205),
+        c(0.35, 34.0, -3.0196, 3.0196),
+    ]
+};
 
 impl JointLimits {
     /// The FR3 datasheet values (see the module docs).
@@ -41,7 +91,17 @@ impl JointLimits {
             velocity: [2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26],
             acceleration: [10.0; DOF],
             jerk: [5000.0; DOF],
+            velocity_curves: Some(FR3_VELOCITY_CURVES),
         }
+    }
+
+    /// The fastest allowed speed of joint `j` (rad/s) at `q`, moving up or down.
+    pub fn velocity_at(&self, j: usize, q: f64, positive: bool) -> f64 {
+        let curve = self
+            .velocity_curves
+            .as_ref()
+            .map_or(f64::INFINITY, |c| c[j].bound(q, positive));
+        self.velocity[j].min(curve)
     }
 
     /// Reads an override (JSON with every field, e.g. for newer firmware limits).
@@ -50,9 +110,14 @@ impl JointLimits {
             what: "joint limits",
             why: format!("{}: {e}", path.display()),
         })?;
-        let l: Self = serde_json::from_str(&text).map_err(|e| RobotError::Input {
+        Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Parses and checks an override; `source` (a path or a request field) prefixes errors.
+    pub fn from_json(text: &str, source: &str) -> Result<Self> {
+        let l: Self = serde_json::from_str(text).map_err(|e| RobotError::Input {
             what: "joint limits",
-            why: format!("{}: {e}", path.display()),
+            why: format!("{source}: {e}"),
         })?;
         for i in 0..DOF {
             let ordered = l.position_min[i] < l.position_max[i];
@@ -63,8 +128,7 @@ impl JointLimits {
                 return Err(RobotError::Input {
                     what: "joint limits",
                     why: format!(
-                        "{}: joint {} has an empty or non-positive limit",
-                        path.display(),
+                        "{source}: joint {} has an empty or non-positive limit",
                         i + 1
                     ),
                 });

@@ -1,13 +1,19 @@
 //! Executing a chosen grasp on a Franka FR3: the arm's kinematics and limits ([`fr3`]), hand-eye
 //! calibration ([`calibration`]), jerk-limited joint trajectories ([`trajectory`]), the grasp plan
-//! with its safety checks ([`plan`]), the `Robot` trait with a simulated backend ([`sim`]), and
-//! episode logs in MCAP with Foxglove schemas ([`log`]).
+//! with its safety checks ([`plan`]), the `Robot` trait ([`backend`]) with a simulated backend
+//! ([`sim`]) and the real FR3 over FCI ([`fci`], feature `fr3`), and episode logs in MCAP with
+//! Foxglove schemas ([`log`]).
 
+pub mod backend;
 pub mod calibration;
+#[cfg(feature = "fr3")]
+pub mod fci;
 pub mod fr3;
 pub mod log;
 pub mod plan;
 pub mod sim;
+
+pub use backend::{Execution, Robot, RobotState};
 pub mod trajectory;
 
 /// Why a robot operation failed or was refused; nothing moved when planning fails.
@@ -21,6 +27,10 @@ pub enum RobotError {
     Refused(String),
     #[error("robot fault: {0}")]
     Fault(String),
+    #[error("no connection to the robot: {0}")]
+    Communication(String),
+    #[error("the robot speaks another protocol: {0}")]
+    Version(String),
     #[error("episode log {path}: {why}")]
     Log {
         path: std::path::PathBuf,

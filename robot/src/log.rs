@@ -15,7 +15,7 @@ use graspmolmo_data::RgbImage;
 use nalgebra::{Isometry3, Point3};
 use serde_json::{json, Value};
 
-use crate::sim::RobotState;
+use crate::backend::RobotState;
 use crate::{Result, RobotError};
 
 /// Topics written, with their schema names.
@@ -60,7 +60,8 @@ fn schema(name: &str) -> Value {
         }
         "graspmolmo.JointState" => {
             json!({"timestamp": time, "name": {"type": "array", "items": {"type": "string"}},
-            "position": {"type": "array", "items": {"type": "number"}}, "velocity": {"type": "array", "items": {"type": "number"}}})
+            "position": {"type": "array", "items": {"type": "number"}}, "velocity": {"type": "array", "items": {"type": "number"}},
+            "commanded": {"type": "array", "items": {"type": "number"}}})
         }
         _ => {
             json!({"timestamp": time, "width": {"type": "number"}, "command": {"type": "string"}, "grasped": {"type": "boolean"}})
@@ -260,13 +261,15 @@ impl EpisodeLog {
         )
     }
 
+    /// One control tick: measured `position`/`velocity` (what the arm did) and the
+    /// `commanded` position the controller was tracking.
     pub fn joints(&mut self, t_ns: u64, state: &RobotState) -> Result<()> {
         let names: Vec<String> = (1..=7).map(|i| format!("fr3_joint{i}")).collect();
         self.write(
             "/joint_states",
             t_ns,
             &json!({"timestamp": stamp(t_ns), "name": names,
-            "position": state.joints, "velocity": state.velocities}),
+            "position": state.joints, "velocity": state.velocities, "commanded": state.commanded}),
         )
     }
 

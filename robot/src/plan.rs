@@ -11,8 +11,8 @@ use graspmolmo_data::hand::{HandCollisionModel, FINGER_TIP_DEPTH};
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::fr3::{flange_from_grasp, Fr3, Joints, DOF, HAND_TCP_OFFSET};
-use crate::trajectory::{point_to_point, JointTrajectory};
+use crate::fr3::{flange_from_grasp, Fr3, JointLimits, Joints, DOF, HAND_TCP_OFFSET};
+use crate::trajectory::{point_to_point, through_waypoints, JointTrajectory, DT};
 use crate::{Result, RobotError};
 
 /// Settings of a grasp plan.
@@ -28,8 +28,15 @@ pub struct PlanConfig {
     /// TCP and fingertips must stay in this base-frame box (m); its floor is the table top.
     pub workspace_min: [f64; 3],
     pub workspace_max: [f64; 3],
-    /// Fraction of the joint limits trajectories may use.
+    /// Fraction of the joint velocity limits trajectories may use. Half by default: the robot
+    /// judges the measured velocity as well as the commanded one (under the joint impedance
+    /// controller the measured one overshoots, ~7% in franka-sim).
     pub limit_safety: f64,
+    /// Fraction of the joint acceleration and jerk limits (a tenth by default). A late or lost
+    /// 1 kHz cycle is extrapolated by the robot and the resumed command differenced against
+    /// the guess; on franka-sim on 2 cores that read up to ~3x the commanded acceleration
+    /// (reflexes seen with 5, 2.4 and 1.8 rad/s^2 planned, none in moves at 1 rad/s^2).
+    pub acceleration_safety: f64,
     /// Gripper opening on the approach (m) and the grasp command.
     pub open_width: f64,
     pub grasp_force: f64,
@@ -48,12 +55,35 @@ impl Default for PlanConfig {
             max_line_deviation: 0.002,
             workspace_min: [0.15, -0.7, 0.0],
             workspace_max: [0.9, 0.7, 1.0],
-            limit_safety: 0.9,
+            limit_safety: 0.5,
+            acceleration_safety: 0.1,
             open_width: 0.08,
             grasp_force: 20.0,
             grasp_speed: 0.05,
             retreat: None,
             clearance: 0.0,
+        }
+    }
+}
+
+impl PlanConfig {
+    /// The limits trajectories are timed against: the arm's, scaled by the safety fractions.
+    pub fn planning_limits(&self, l: &JointLimits) -> JointLimits {
+        let scale = |v: [f64; DOF], f: f64| v.map(|x| x * f);
+        let f = self.limit_safety;
+        JointLimits {
+            velocity: scale(l.velocity, f),
+            acceleration: scale(l.acceleration, self.acceleration_safety),
+            jerk: scale(l.jerk, self.acceleration_safety),
+            // f * (-o + sqrt(2 d x)) = -(f o) + sqrt(2 (f^2 d) x): the curves, scaled exactly.
+            velocity_curves: l.velocity_curves.map(|c| {
+                c.map(|c| crate::fr3::VelocityCurve {
+                    offset: c.offset * f,
+                    deceleration: c.deceleration * f * f,
+                    ..c
+                })
+            }),
+            ..l.clone()
         }
     }
 }
@@ -153,8 +183,8 @@ fn hand_hits(
     hits
 }
 
-/// Joint-space moves between Cartesian waypoints on the line from `a` to `b` (base-from-flange),
-/// subdivided until every sampled TCP stays within `max_line_deviation` of the line.
+/// One joint-space move through IK waypoints on the line from `a` to `b` (base-from-flange),
+/// with more waypoints until every sampled TCP stays within `max_line_deviation` of the line.
 fn straight_line(
     arm: &Fr3,
     from: &Joints,
@@ -165,23 +195,23 @@ fn straight_line(
 ) -> Result<(JointTrajectory, Joints)> {
     let mut pieces = 1usize;
     loop {
-        let mut traj = JointTrajectory { positions: vec![] };
-        let mut q = *from;
+        let mut waypoints = vec![*from];
         let mut ok = true;
         for k in 1..=pieces {
             let t = k as f64 / pieces as f64;
             let target = a.lerp_slerp(b, t);
-            let sol = arm.ik(&target, &q).map_err(|e| match e {
+            let seed = waypoints[waypoints.len() - 1];
+            let sol = arm.ik(&target, &seed).map_err(|e| match e {
                 RobotError::Unreachable { why, .. } => RobotError::Unreachable {
                     what: format!("{what} waypoint {k}/{pieces}"),
                     why,
                 },
                 e => e,
             })?;
-            let seg = point_to_point(&q, &sol.joints, &arm.limits, cfg.limit_safety);
-            traj.extend(&seg);
-            q = sol.joints;
+            waypoints.push(sol.joints);
         }
+        let q = waypoints[waypoints.len() - 1];
+        let traj = through_waypoints(&waypoints, &cfg.planning_limits(&arm.limits), 1.0);
         // Deviation of the TCP from the straight line.
         let (pa, pb) = (a.translation.vector, b.translation.vector);
         let dir = (pb - pa).normalize();
@@ -293,7 +323,7 @@ fn plan_one(
             e => e,
         })?
         .joints;
-    let to_pre = point_to_point(start, &pre_q, &arm.limits, cfg.limit_safety);
+    let to_pre = point_to_point(start, &pre_q, &cfg.planning_limits(&arm.limits), 1.0);
     let (approach_traj, grasp_q) = straight_line(arm, &pre_q, &pre_f, &g_f, cfg, "approach")?;
     let (lift_traj, lift_q) = straight_line(arm, &grasp_q, &g_f, &lift_f, cfg, "lift")?;
     let mut steps = vec![
@@ -328,7 +358,7 @@ fn plan_one(
         }
         steps.push(Step::Move {
             name: "retreat",
-            trajectory: point_to_point(&lift_q, r, &arm.limits, cfg.limit_safety),
+            trajectory: point_to_point(&lift_q, r, &cfg.planning_limits(&arm.limits), 1.0),
         });
     }
     let plan = GraspPlan {
@@ -345,8 +375,30 @@ fn plan_one(
 /// Every sample within the position limits and every finite difference within the velocity,
 /// acceleration and jerk limits.
 pub fn check_limits(arm: &Fr3, plan: &GraspPlan) -> Result<()> {
-    let l = &arm.limits;
     for (name, t) in plan.trajectories() {
+        check_trajectory(arm, name, t)?;
+    }
+    Ok(())
+}
+
+/// A checked joint-space move from `q0` to `q1` (e.g. to the ready pose).
+pub fn plan_move(arm: &Fr3, q0: &Joints, q1: &Joints, cfg: &PlanConfig) -> Result<JointTrajectory> {
+    for (what, q) in [("start", q0), ("goal", q1)] {
+        if !arm.limits.within(q, 0.0) {
+            return Err(refuse(format!(
+                "the {what} {q:?} is outside the joint limits"
+            )));
+        }
+    }
+    let t = crate::trajectory::point_to_point(q0, q1, &cfg.planning_limits(&arm.limits), 1.0);
+    check_trajectory(arm, "move", &t)?;
+    Ok(t)
+}
+
+/// One trajectory within the limits (see [`check_limits`]).
+pub fn check_trajectory(arm: &Fr3, name: &str, t: &JointTrajectory) -> Result<()> {
+    let l = &arm.limits;
+    {
         if let Some((k, q)) = t
             .positions
             .iter()
@@ -356,6 +408,21 @@ pub fn check_limits(arm: &Fr3, plan: &GraspPlan) -> Result<()> {
             return Err(refuse(format!(
                 "{name}: sample {k} leaves the joint limits ({q:?})"
             )));
+        }
+        // Velocity sample by sample against the position-based limit where it is commanded.
+        for (k, w) in t.positions.windows(2).enumerate() {
+            for (i, (a, b)) in w[0].iter().zip(&w[1]).enumerate() {
+                let v = (b - a) / DT;
+                let max = l.velocity_at(i, *b, v > 0.0);
+                if v.abs() > max {
+                    return Err(refuse(format!(
+                        "{name}: joint {} velocity {:.3} at sample {} exceeds {max:.3} (the limit at {b:.3} rad)",
+                        i + 1,
+                        v.abs(),
+                        k + 1,
+                    )));
+                }
+            }
         }
         let [v, a, j] = t.peak_derivatives();
         for i in 0..DOF {

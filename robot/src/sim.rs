@@ -1,50 +1,11 @@
-//! The `Robot` trait, shaped for the FR3's 1 kHz real-time loop and libfranka's error model (a
-//! motion either completes or stops with a fault that must be acknowledged with `recover`), and a
-//! simulated backend that integrates trajectories kinematically, enforces the joint limits like
-//! the controller's reflexes, and reports what happened. The real FR3 backend is a later issue.
+//! A simulated backend of [`Robot`]: integrates trajectories kinematically, enforces the joint
+//! limits like the controller's reflexes, and reports what happened.
 
-use serde::Serialize;
-
+use crate::backend::{Execution, Robot, RobotState};
 use crate::fr3::{Fr3, Joints, DOF};
 use crate::plan::GripperCommand;
 use crate::trajectory::{JointTrajectory, DT};
 use crate::{Result, RobotError};
-
-/// What the robot reports each control tick.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct RobotState {
-    /// Time since the backend started (s).
-    pub time: f64,
-    pub joints: Joints,
-    pub velocities: Joints,
-    pub gripper_width: f64,
-    /// Set after a fault until `recover`.
-    pub fault: Option<String>,
-}
-
-/// Summary of one executed trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Execution {
-    pub samples: usize,
-    pub duration: f64,
-    pub max_tracking_error: f64,
-}
-
-/// A robot arm with a parallel gripper.
-pub trait Robot {
-    fn state(&self) -> RobotState;
-    /// Runs `trajectory` at 1 kHz; `observer` sees the state after every tick (for logging).
-    fn execute(
-        &mut self,
-        trajectory: &JointTrajectory,
-        observer: &mut dyn FnMut(&RobotState),
-    ) -> Result<Execution>;
-    fn gripper(&mut self, command: &GripperCommand) -> Result<bool>;
-    /// Stops any motion (the next `execute` starts from rest).
-    fn stop(&mut self);
-    /// Acknowledges a fault (libfranka `automaticErrorRecovery`).
-    fn recover(&mut self) -> Result<()>;
-}
 
 /// Kinematic simulation of an FR3 with a Franka hand.
 #[derive(Debug, Clone)]
@@ -62,9 +23,12 @@ impl SimRobot {
             state: RobotState {
                 time: 0.0,
                 joints,
+                commanded: joints,
                 velocities: [0.0; DOF],
                 gripper_width: 0.08,
                 fault: None,
+                mode: "idle".into(),
+                errors: vec![],
             },
             object_width: Some(0.03),
         }
@@ -78,8 +42,12 @@ impl SimRobot {
 }
 
 impl Robot for SimRobot {
-    fn state(&self) -> RobotState {
-        self.state.clone()
+    fn name(&self) -> &'static str {
+        "the simulated FR3"
+    }
+
+    fn state(&mut self) -> Result<RobotState> {
+        Ok(self.state.clone())
     }
 
     fn execute(
@@ -91,11 +59,7 @@ impl Robot for SimRobot {
             return Err(RobotError::Fault(format!("{f} (call recover first)")));
         }
         let Some(first) = t.positions.first() else {
-            return Ok(Execution {
-                samples: 0,
-                duration: 0.0,
-                max_tracking_error: 0.0,
-            });
+            return Ok(Execution::default());
         };
         let start_err = (0..DOF)
             .map(|j| (first[j] - self.state.joints[j]).abs())
@@ -131,6 +95,7 @@ impl Robot for SimRobot {
                 }
             }
             self.state.joints = *q;
+            self.state.commanded = *q;
             self.state.velocities = v;
             self.state.time += DT;
             prev_v = v;
@@ -142,6 +107,7 @@ impl Robot for SimRobot {
             samples: t.positions.len(),
             duration: t.duration(),
             max_tracking_error: 0.0,
+            lost_cycles: 0,
         })
     }
 
@@ -171,6 +137,11 @@ impl Robot for SimRobot {
 
     fn recover(&mut self) -> Result<()> {
         self.state.fault = None;
+        Ok(())
+    }
+
+    fn home_gripper(&mut self) -> Result<()> {
+        self.state.gripper_width = 0.08;
         Ok(())
     }
 }

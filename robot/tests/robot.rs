@@ -8,7 +8,8 @@ use graspmolmo_robot::calibration::{isometry, HandEye};
 use graspmolmo_robot::fr3::{Fr3, Joints, DOF, READY};
 use graspmolmo_robot::log::{EpisodeLog, TOPICS};
 use graspmolmo_robot::plan::{check_limits, plan_grasp, PlanConfig, Step};
-use graspmolmo_robot::sim::{Robot, SimRobot};
+use graspmolmo_robot::sim::SimRobot;
+use graspmolmo_robot::Robot;
 use graspmolmo_robot::{RobotError, SplitMix};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -227,7 +228,7 @@ fn the_sim_executes_a_plan_and_the_episode_reads_back() {
     for step in &plan.steps {
         match step {
             Step::Move { trajectory, .. } => {
-                let mut obs = |s: &graspmolmo_robot::sim::RobotState| {
+                let mut obs = |s: &graspmolmo_robot::RobotState| {
                     let t = (s.time * 1e9) as u64;
                     log.joints(t, s).unwrap();
                     joint_msgs += 1;
@@ -239,7 +240,8 @@ fn the_sim_executes_a_plan_and_the_episode_reads_back() {
             }
         }
     }
-    let end = arm.flange(&robot.state().joints) * graspmolmo_robot::fr3::flange_from_grasp();
+    let end =
+        arm.flange(&robot.state().unwrap().joints) * graspmolmo_robot::fr3::flange_from_grasp();
     assert!(
         (end.translation.vector.z - plan.base_from_grasp.translation.vector.z - 0.10).abs() < 1e-4,
         "lifted 10 cm"

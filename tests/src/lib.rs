@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod franka_sim;
 pub mod https;
 
 /// The fixture root: `$GRASPMOLMO_FIXTURES` if set, else this crate's `fixtures/` folder.
@@ -76,6 +77,76 @@ pub fn i64s(t: &candle_core::Tensor) -> Vec<i64> {
         .and_then(|t| t.flatten_all())
         .and_then(|t| t.to_vec1())
         .unwrap_or_else(|e| panic!("tensor to i64: {e}"))
+}
+
+/// A tensor flattened to u32 (token ids).
+pub fn u32s(t: &candle_core::Tensor) -> Vec<u32> {
+    i64s(t).into_iter().map(|v| v as u32).collect()
+}
+
+/// The tiny model's image-prompt case: the processor's inputs (`input_ids`, `images`,
+/// `image_masks`, `image_input_idx`, from the preprocess fixture the case names) and the
+/// reference's outputs (`molmo-tiny/image_prompt_outputs.safetensors`).
+pub struct TinyImagePrompt {
+    pub ids: Vec<u32>,
+    pub image: graspmolmo_model::ImageInputs,
+    pub refs: std::collections::HashMap<String, candle_core::Tensor>,
+}
+
+pub fn tiny_image_prompt() -> TinyImagePrompt {
+    let outputs = read_json("molmo-tiny/outputs.json");
+    let inputs = load_safetensors(
+        outputs["image_prompt"]["preprocess_fixture"]
+            .as_str()
+            .expect("preprocess_fixture"),
+    );
+    let image = graspmolmo_model::ImageInputs::single(
+        inputs["images"].clone(),
+        Some(inputs["image_masks"].clone()),
+        &i64s(&inputs["image_input_idx"]),
+    )
+    .expect("image inputs");
+    TinyImagePrompt {
+        ids: u32s(&inputs["input_ids"]),
+        image,
+        refs: load_safetensors("molmo-tiny/image_prompt_outputs.safetensors"),
+    }
+}
+
+/// One message of an MCAP episode log.
+#[derive(Debug, Clone)]
+pub struct LoggedMessage {
+    pub topic: String,
+    pub schema: String,
+    pub log_time: u64,
+    pub data: serde_json::Value,
+}
+
+/// Every message of an MCAP episode log, in order; panics unless each channel has a
+/// `jsonschema` schema and each message is JSON (what Foxglove needs to open it).
+pub fn read_mcap(path: &Path) -> Vec<LoggedMessage> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    mcap::MessageStream::new(&bytes)
+        .unwrap_or_else(|e| panic!("{}: not an MCAP file: {e}", path.display()))
+        .map(|m| {
+            let m = m.unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let s = m
+                .channel
+                .schema
+                .as_ref()
+                .expect("every channel has a schema");
+            assert_eq!(
+                (s.encoding.as_str(), m.channel.message_encoding.as_str()),
+                ("jsonschema", "json")
+            );
+            LoggedMessage {
+                topic: m.channel.topic.clone(),
+                schema: s.name.clone(),
+                log_time: m.log_time,
+                data: serde_json::from_slice(&m.data).expect("JSON message"),
+            }
+        })
+        .collect()
 }
 
 /// A file of the committed sample scene (`assets/sample-scene`).

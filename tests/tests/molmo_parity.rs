@@ -5,16 +5,15 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use graspmolmo_model::{generation::argmax, GenerationConfig, ImageInputs, Molmo};
-use graspmolmo_tests::{assert_close, f32s, fixture, i64s, load_safetensors as load, read_json};
+use graspmolmo_tests::{
+    assert_close, f32s, fixture, i64s, load_safetensors as load, read_json, tiny_image_prompt,
+    u32s, TinyImagePrompt,
+};
 
 const TOL: f32 = 1e-4;
 
 fn load_model() -> Molmo {
     Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).expect("tiny model loads")
-}
-
-fn u32s(t: &Tensor) -> Vec<u32> {
-    i64s(t).into_iter().map(|v| v as u32).collect()
 }
 
 /// Checks logits at the stored positions, and at every position the reference's top-10 values
@@ -77,25 +76,9 @@ fn check_logits(model: &Molmo, hidden: &Tensor, refs: &HashMap<String, Tensor>, 
 
 #[test]
 fn image_prompt_matches_reference() {
-    let outputs = read_json("molmo-tiny/outputs.json");
-    let case = &outputs["image_prompt"];
-    let inputs = load(
-        case["preprocess_fixture"]
-            .as_str()
-            .expect("preprocess_fixture"),
-    );
-    let refs = load("molmo-tiny/image_prompt_outputs.safetensors");
+    let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
     let model = load_model();
-
-    let ids = u32s(&inputs["input_ids"]);
     assert_eq!(ids, u32s(&refs["input_ids"]));
-    let idx = i64s(&inputs["image_input_idx"]);
-    let image = ImageInputs::single(
-        inputs["images"].clone(),
-        Some(inputs["image_masks"].clone()),
-        &idx,
-    )
-    .unwrap();
 
     // ViT: selected layers of the listed crops (class token dropped) and the class tokens.
     let vit = model

@@ -95,6 +95,11 @@ pub struct DataConfig {
     /// Seed of the mixture sampler and the style-prefix draws.
     #[serde(default)]
     pub seed: u64,
+    /// Shares of source groups (`[data.groups] pointing = 0.20`): a source with `group = ".."`
+    /// gets the group's share split by the square root of its size, as Molmo's
+    /// `RootSizeMixture` does; sources without a group keep their `weight`.
+    #[serde(default)]
+    pub groups: std::collections::BTreeMap<String, f64>,
     pub sources: Vec<SourceConfig>,
 }
 
@@ -106,8 +111,35 @@ pub struct SourceConfig {
     /// `path`, `split`, `cot`), `taskgrasp-image` (the TaskGrasp-Image folder, `path`, `split`
     /// mode, `fold`, `all_positives`) or `synthetic-pointing`.
     pub kind: String,
-    /// Share of the mixture (normalised over all sources).
+    /// Share of the mixture (normalised over all sources); leave out for a source in a group.
+    #[serde(default)]
     pub weight: f64,
+    /// The group (`data.groups`) whose share this source takes part in.
+    #[serde(default)]
+    pub group: Option<String>,
+    /// The size used for the square-root split within the group (default: the source's
+    /// length; Molmo overrides PixMo-Cap with 50,000).
+    #[serde(default)]
+    pub size: Option<usize>,
+    /// PixMo sets and `parquet-qa` with URLs: the image cache of `graspmolmo-train fetch-images`.
+    #[serde(default)]
+    pub images: Option<PathBuf>,
+    /// PixMo-Points / PixMo-Count: `pointing` or `point_count` (defaults: point_count for
+    /// PixMo-Points, pointing for PixMo-Count, as Molmo's `counting=False` gives them);
+    /// `parquet-qa` (required): Molmo's style of the set (`vqa2`, `text_vqa`, `chart_qa`, ...),
+    /// which prefixes every question (`vqa2: <question>`).
+    #[serde(default)]
+    pub style: Option<String>,
+    /// PixMo-Cap: train on a random transcript instead of the caption.
+    #[serde(default)]
+    pub transcripts: bool,
+    /// `parquet-qa`: the question, answer and image columns (default question, answer, image).
+    #[serde(default)]
+    pub question_column: Option<String>,
+    #[serde(default)]
+    pub answer_column: Option<String>,
+    #[serde(default)]
+    pub image_column: Option<String>,
     #[serde(default)]
     pub path: Option<PathBuf>,
     /// synthetic-pointing: number of examples, image size and seed.
@@ -310,6 +342,9 @@ impl RunConfig {
             if let Some(p) = &mut s.path {
                 fix(p);
             }
+            if let Some(p) = &mut s.images {
+                fix(p);
+            }
         }
         cfg.check()?;
         Ok(cfg)
@@ -398,12 +433,56 @@ impl RunConfig {
                         ));
                     }
                 }
+                k if k == "parquet-qa" || graspmolmo_data::datasets::pixmo::PixmoKind::parse(k).is_some() => {
+                    let Some(p) = &s.path else {
+                        return bad(format!("data source {:?} ({k}) needs a path (the dataset folder)", s.name));
+                    };
+                    if !p.is_dir() {
+                        return bad(format!("data source {:?}: {} is not a folder", s.name, p.display()));
+                    }
+                    if k != "parquet-qa" && s.images.is_none() {
+                        return bad(format!(
+                            "data source {:?} ({k}) needs images = the cache folder of `graspmolmo-train fetch-images`",
+                            s.name
+                        ));
+                    }
+                    if k == "parquet-qa" && s.style.is_none() {
+                        return bad(format!(
+                            "data source {:?} (parquet-qa) needs style, Molmo's style name of the set (vqa2, text_vqa, chart_qa, ...)",
+                            s.name
+                        ));
+                    }
+                    if matches!(k, "pixmo-points" | "pixmo-count")
+                        && !matches!(s.style.as_deref(), None | Some("pointing" | "point_count"))
+                    {
+                        return bad(format!(
+                            "data source {:?}: style must be pointing or point_count",
+                            s.name
+                        ));
+                    }
+                }
                 k => {
                     return bad(format!(
-                        "data source {:?}: unknown kind {k:?} (jsonl, prism, taskgrasp-image, synthetic-pointing)",
+                        "data source {:?}: unknown kind {k:?} (jsonl, prism, taskgrasp-image, synthetic-pointing, parquet-qa, {})",
+                        s.name,
+                        graspmolmo_data::datasets::pixmo::PixmoKind::NAMES.join(", ")
+                    ))
+                }
+            }
+            match &s.group {
+                Some(g) if !self.data.groups.contains_key(g) => {
+                    return bad(format!(
+                        "data source {:?}: group {g:?} is not in data.groups",
                         s.name
                     ))
                 }
+                Some(_) if s.weight != 0.0 => {
+                    return bad(format!(
+                        "data source {:?}: a source in a group takes its share from the group; leave out weight",
+                        s.name
+                    ))
+                }
+                _ => {}
             }
         }
         if self.run.max_steps == 0 || self.run.batch_size == 0 || self.run.checkpoint_every == 0 {

@@ -55,6 +55,44 @@ pub trait Dataset: Send + Sync {
         self.len() == 0
     }
     fn get(&self, index: usize) -> Result<Example>;
+    /// [`get`](Self::get) with the trainer's seeded draws (template and prefix choices of the
+    /// formatted sources; their state is checkpointed, so resuming draws the same).
+    fn get_with(&self, index: usize, _rng: &mut SplitMix64) -> Result<Example> {
+        self.get(index)
+    }
+}
+
+/// The sampler's weight of each source: its `weight`, or for a source in a group the group's
+/// share split by `sqrt(size)` among the group (Molmo's `RootSizeMixture`; `size` overrides
+/// the length, as Molmo's `("pixmo_cap", 50000)`).
+pub fn mixture_weights(cfg: &crate::config::DataConfig, lens: &[usize]) -> Result<Vec<f64>> {
+    let mut root_sum: std::collections::BTreeMap<&str, f64> = Default::default();
+    for (s, &n) in cfg.sources.iter().zip(lens) {
+        if let Some(g) = &s.group {
+            *root_sum.entry(g.as_str()).or_default() += (s.size.unwrap_or(n) as f64).sqrt();
+        }
+    }
+    cfg.sources
+        .iter()
+        .zip(lens)
+        .map(|(s, &n)| match &s.group {
+            None => Ok(s.weight),
+            Some(g) => {
+                let share = cfg.groups.get(g).copied().ok_or_else(|| {
+                    TrainError::Config(format!(
+                        "source {:?}: group {g:?} is not in data.groups",
+                        s.name
+                    ))
+                })?;
+                let sum = root_sum.get(g.as_str()).copied().unwrap_or(0.0);
+                Ok(if sum > 0.0 {
+                    share * (s.size.unwrap_or(n) as f64).sqrt() / sum
+                } else {
+                    0.0
+                })
+            }
+        })
+        .collect()
 }
 
 /// GraspMolmo's packaged samples, one JSON object per line:
@@ -148,6 +186,36 @@ pub struct SamplerState {
     pub total: u64,
 }
 
+/// Item `pos` of a seeded permutation of `0..n`: a 4-round Feistel network on the smallest
+/// even-bit domain that holds `n`, cycle-walked back into `0..n`. O(1) time and memory per
+/// draw for any `n` (a shuffled copy of a 2-million-row PixMo set per draw would not be).
+pub fn permuted(n: usize, pos: usize, key: u64) -> usize {
+    if n <= 1 {
+        return 0;
+    }
+    let bits = (usize::BITS - (n - 1).leading_zeros()).max(2);
+    let half = bits.div_ceil(2);
+    let mask = (1u64 << half) - 1;
+    let round_keys: [u64; 4] = std::array::from_fn(|i| {
+        SplitMix64(key ^ (i as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)).next_u64()
+    });
+    let encrypt = |x: u64| {
+        let (mut l, mut r) = (x >> half, x & mask);
+        for k in round_keys {
+            let f = SplitMix64(r ^ k).next_u64() & mask;
+            (l, r) = (r, l ^ f);
+        }
+        (l << half) | r
+    };
+    let mut y = encrypt(pos as u64);
+    // The domain has at most 4n values, so a walk takes a few steps on average; it ends because
+    // the cycle through `pos` (which is below n) returns to a value below n.
+    while y >= n as u64 {
+        y = encrypt(y);
+    }
+    y as usize
+}
+
 /// Draws (source, index) pairs: the source by weight, then the next item of that source's
 /// shuffled epoch (a fresh seeded shuffle per epoch).
 #[derive(Debug, Clone)]
@@ -196,18 +264,10 @@ impl MixtureSampler {
         let n = self.lens[source];
         let epoch = k / n as u64;
         let pos = (k % n as u64) as usize;
-        // Fisher-Yates of 0..n with an epoch seed; n is a dataset size, so this stays cheap
-        // for the sizes used here (a real corpus would use a Feistel permutation instead).
-        let mut perm: Vec<usize> = (0..n).collect();
-        let mut rng = SplitMix64(
-            self.seed
-                ^ (source as u64).wrapping_mul(0xA24B_AED4_963E_E407)
-                ^ epoch.wrapping_mul(0x9FB2_1C65_1E98_DF25),
-        );
-        for i in (1..n).rev() {
-            perm.swap(i, rng.below(i + 1));
-        }
-        perm[pos]
+        let key = self.seed
+            ^ (source as u64).wrapping_mul(0xA24B_AED4_963E_E407)
+            ^ epoch.wrapping_mul(0x9FB2_1C65_1E98_DF25);
+        permuted(n, pos, key)
     }
 
     /// The next (source, index).
@@ -256,6 +316,16 @@ mod tests {
         sorted.sort();
         assert_eq!(sorted, vec![0, 1, 2, 3, 4]);
         assert!(MixtureSampler::new(&[1.0], &[0], 0).is_err());
+        // The permutation is one: every item once, for sizes around powers of two.
+        for n in [1usize, 2, 3, 4, 5, 7, 8, 9, 1000, 1023, 1024, 1025] {
+            let mut seen: Vec<usize> = (0..n).map(|p| permuted(n, p, 42)).collect();
+            seen.sort();
+            assert_eq!(seen, (0..n).collect::<Vec<_>>(), "n = {n}");
+        }
+        assert_ne!(
+            (0..100).map(|p| permuted(100, p, 1)).collect::<Vec<_>>(),
+            (0..100).map(|p| permuted(100, p, 2)).collect::<Vec<_>>()
+        );
         assert!(MixtureSampler::new(&[0.0, 0.0], &[1, 1], 0).is_err());
     }
 }

@@ -31,14 +31,17 @@ pub struct InspectRow {
 pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
     use sha2::Digest;
     let sources = build_sources(cfg)?;
-    let weights: Vec<f64> = cfg.data.sources.iter().map(|s| s.weight).collect();
     let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
+    let weights = crate::data::mixture_weights(&cfg.data, &lens)?;
     let mut sampler = MixtureSampler::new(&weights, &lens, cfg.data.seed)?;
+    let mut rng = crate::data::SplitMix64(cfg.data.seed ^ 0x0057_171E);
     let mut out = Vec::with_capacity(count);
     for draw in 0..count {
         let (s, i) = sampler.draw();
         let src = &sources[s];
-        let loaded = src.get(i).and_then(|e| Ok((e.image.load()?, e)));
+        let loaded = src
+            .get_with(i, &mut rng)
+            .and_then(|e| Ok((e.image.load()?, e)));
         out.push(match loaded {
             Ok((img, e)) => {
                 let m = e.messages.first();
@@ -71,4 +74,43 @@ pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
         });
     }
     Ok(out)
+}
+
+/// One source's configured and realised share of a run's mixture.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ShareRow {
+    pub source: String,
+    pub group: Option<String>,
+    pub examples: usize,
+    /// The sampler's normalised weight.
+    pub configured: f64,
+    /// The fraction of `draws` that came from it.
+    pub realised: f64,
+}
+
+/// The realised share of each source over the sampler's first `draws` draws (no example is
+/// loaded), beside the configured one.
+pub fn shares(cfg: &RunConfig, draws: usize) -> Result<Vec<ShareRow>> {
+    let sources = build_sources(cfg)?;
+    let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
+    let weights = crate::data::mixture_weights(&cfg.data, &lens)?;
+    let mut sampler = MixtureSampler::new(&weights, &lens, cfg.data.seed)?;
+    let mut counts = vec![0usize; sources.len()];
+    for _ in 0..draws {
+        counts[sampler.draw().0] += 1;
+    }
+    let norm = sampler.weights().to_vec();
+    Ok(cfg
+        .data
+        .sources
+        .iter()
+        .enumerate()
+        .map(|(i, s)| ShareRow {
+            source: s.name.clone(),
+            group: s.group.clone(),
+            examples: lens[i],
+            configured: norm[i],
+            realised: counts[i] as f64 / draws.max(1) as f64,
+        })
+        .collect())
 }

@@ -11,6 +11,7 @@ pub mod data;
 pub mod dist;
 mod error;
 pub mod flat;
+pub mod images;
 pub mod inspect;
 pub mod optim;
 pub mod parallel;

@@ -87,10 +87,128 @@ enum Sub {
         config: PathBuf,
         #[arg(long, default_value_t = 10)]
         count: usize,
+        /// Instead: draw this many (source, index) pairs without loading them and print each
+        /// source's configured and realised share of the mixture.
+        #[arg(long)]
+        shares: Option<usize>,
         /// One JSON object per line.
         #[arg(long)]
         json: bool,
     },
+    /// Download every image a parquet set references (`image_url`, checked against
+    /// `image_sha256` when the set has it) into a content-addressed cache: parallel, with
+    /// retries and back-off, resumable (cached images are not fetched again), atomic writes.
+    /// Writes <cache>/fetch-report.json with the URLs that failed and why. Exit 0 when every image
+    /// is cached, 3 when some could not be (training skips and counts their examples).
+    FetchImages {
+        /// The dataset folder (data/*.parquet, as on the Hugging Face hub).
+        #[arg(long)]
+        data: PathBuf,
+        /// The cache folder (default: <data>/images); give it to the source as `images`.
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// Only the files of this split (train-*.parquet).
+        #[arg(long)]
+        split: Option<String>,
+        /// Downloads at a time.
+        #[arg(long, default_value_t = 8)]
+        jobs: usize,
+        /// Tries per image.
+        #[arg(long, default_value_t = 3)]
+        tries: usize,
+        /// Seconds to wait for one server's answer.
+        #[arg(long, default_value_t = 60)]
+        timeout: u64,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Exit code of `fetch-images` when some images could not be cached.
+const EXIT_SOME_IMAGES_FAILED: u8 = 3;
+
+fn fetch_images(cli: &Sub) -> anyhow::Result<u8> {
+    let Sub::FetchImages {
+        data,
+        cache,
+        split,
+        jobs,
+        tries,
+        timeout,
+        quiet,
+        json,
+    } = cli
+    else {
+        return Ok(0);
+    };
+    let cache = cache.clone().unwrap_or_else(|| data.join("images"));
+    let images = graspmolmo_train::images::images_of(data, split.as_deref())?;
+    let opts = graspmolmo_train::images::FetchOptions {
+        jobs: *jobs,
+        tries: *tries,
+        timeout: std::time::Duration::from_secs(*timeout),
+        progress: !*quiet,
+    };
+    let report = graspmolmo_train::images::fetch(&cache, &images, &opts)?;
+    let text = serde_json::to_vec_pretty(&report)?;
+    graspmolmo_weights::fsutil::write_atomic(&cache.join("fetch-report.json"), &text)?;
+    if *json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} images: {} already cached, {} downloaded, {} failed ({} with another sha256) -> {}",
+            report.images,
+            report.already_cached,
+            report.downloaded,
+            report.failed.len(),
+            report.hash_mismatch.len(),
+            cache.display()
+        );
+        for (url, why) in report.failed.iter().take(20) {
+            println!("  {url}: {why}");
+        }
+        if report.failed.len() > 20 {
+            println!(
+                "  ... {} more in {}",
+                report.failed.len() - 20,
+                cache.join("fetch-report.json").display()
+            );
+        }
+    }
+    Ok(if report.failed.is_empty() {
+        0
+    } else {
+        EXIT_SOME_IMAGES_FAILED
+    })
+}
+
+fn shares(config: &std::path::Path, draws: usize, json: bool) -> anyhow::Result<()> {
+    let cfg = RunConfig::from_file(config)?;
+    let rows = graspmolmo_train::inspect::shares(&cfg, draws)?;
+    if json {
+        for r in &rows {
+            println!("{}", serde_json::to_string(r)?);
+        }
+        return Ok(());
+    }
+    println!("mixture over {draws} draws (seed {})", cfg.data.seed);
+    println!("| source | group | examples | configured | realised |");
+    println!("|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {} | {:.2}% | {:.2}% |",
+            r.source,
+            r.group.as_deref().unwrap_or("-"),
+            r.examples,
+            r.configured * 100.0,
+            r.realised * 100.0
+        );
+    }
+    Ok(())
 }
 
 fn inspect(config: &std::path::Path, count: usize, json: bool) -> anyhow::Result<()> {
@@ -179,10 +297,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     if let Some(Sub::Inspect {
         config,
         count,
+        shares: draws,
         json,
     }) = &cli.command
     {
-        return inspect(config, *count, *json);
+        return match draws {
+            Some(n) => shares(config, *n, *json),
+            None => inspect(config, *count, *json),
+        };
     }
     let Some(config) = &cli.config else {
         anyhow::bail!("--config is required");
@@ -246,6 +368,15 @@ fn main() -> ExitCode {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
+    if let Some(sub @ Sub::FetchImages { .. }) = &cli.command {
+        return match fetch_images(sub) {
+            Ok(code) => ExitCode::from(code),
+            Err(e) => {
+                eprintln!("error: {}", e.root_cause());
+                ExitCode::from(2)
+            }
+        };
+    }
     match run(&cli).context("graspmolmo-train failed") {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

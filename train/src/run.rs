@@ -18,10 +18,11 @@ use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
 use crate::dist::{Collective, SingleProcess};
 use crate::optim::{Optimizer, Schedule};
 use crate::parallel::DataParallel;
-use crate::sources::{PrismSource, TaskGraspSource};
+use crate::sources::{ParquetQaSource, PixmoSource, PrismSource, TaskGraspSource};
 use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::trainer::{StepReport, TrainModel};
 use crate::{Result, TrainError};
+use graspmolmo_data::datasets::pixmo::PixmoKind;
 use graspmolmo_data::datasets::prism::Split;
 
 /// One line of `metrics.jsonl`.
@@ -96,6 +97,45 @@ pub fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                         )?)
                     }
                 }
+                "parquet-qa" => {
+                    let p = s
+                        .path
+                        .as_ref()
+                        .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
+                    Box::new(ParquetQaSource::open(
+                        &s.name,
+                        p,
+                        s.split.as_deref(),
+                        (
+                            s.question_column.as_deref().unwrap_or("question"),
+                            s.answer_column.as_deref().unwrap_or("answer"),
+                            s.image_column.as_deref().unwrap_or("image"),
+                        ),
+                        s.images.as_deref(),
+                        s.style.as_deref().unwrap_or("plain"),
+                    )?)
+                }
+                k if PixmoKind::parse(k).is_some() => {
+                    let kind = PixmoKind::parse(k).ok_or_else(|| TrainError::Config(k.into()))?;
+                    let (p, images) = match (&s.path, &s.images) {
+                        (Some(p), Some(i)) => (p, i),
+                        _ => {
+                            return Err(TrainError::Config(format!(
+                                "{} needs path and images",
+                                s.name
+                            )))
+                        }
+                    };
+                    Box::new(PixmoSource::open(
+                        &s.name,
+                        kind,
+                        p,
+                        s.split.as_deref(),
+                        images,
+                        s.style.as_deref(),
+                        s.transcripts,
+                    )?)
+                }
                 _ => {
                     let (w, h) = s.image_size.unwrap_or((96, 72));
                     let (lo, hi) = s.shapes.unwrap_or(DEFAULT_SHAPES);
@@ -136,8 +176,8 @@ impl Run {
     ) -> Result<Self> {
         cfg.check()?;
         let sources = build_sources(&cfg)?;
-        let weights: Vec<f64> = cfg.data.sources.iter().map(|s| s.weight).collect();
         let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
+        let weights = crate::data::mixture_weights(&cfg.data, &lens)?;
         let mut sampler = MixtureSampler::new(&weights, &lens, cfg.data.seed)?;
         let mut processor = Processor::from_dir(&cfg.model.base)?;
         if let Some(pc) = &cfg.model.preprocessor {
@@ -273,7 +313,7 @@ impl Run {
         while out.len() < self.cfg.run.batch_size {
             let (s, i) = self.sampler.draw();
             let ex = self.sources[s]
-                .get(i)
+                .get_with(i, &mut self.style_rng)
                 .and_then(|e| tokenize(&self.processor, &e, s, &mut self.style_rng, &self.device));
             match ex {
                 Ok(e) => {

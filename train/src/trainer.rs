@@ -511,7 +511,7 @@ pub fn example_gradients(
     let n = positions.len();
     let idx = Tensor::from_vec(positions.clone(), n, dev)?;
     let h = hidden.i(0)?.index_select(&idx, 0)?; // [n, hidden], in the graph
-    let head = model.lm_head_weight();
+    let head = model.lm_head_weight()?;
     let hd = h.detach().to_dtype(DType::F32)?;
     let wd = head.detach().to_dtype(DType::F32)?;
     let logits = hd.matmul(&wd.t()?)?; // [n, vocab]

@@ -1,6 +1,6 @@
 //! Opening a model directory's safetensors (one file or an index plus shards), memory-mapped.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
@@ -9,7 +9,7 @@ use candle_nn::var_builder::SimpleBackend;
 use memmap2::{Mmap, UncheckedAdvice};
 use safetensors::SafeTensors;
 
-use crate::{Mismatch, Result, TensorSpec, WeightsError};
+use crate::{check_against, Mismatch, Result, TensorSpec, WeightsError};
 
 pub const SINGLE_FILE: &str = "model.safetensors";
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
@@ -223,36 +223,12 @@ impl Checkpoint {
 
     /// Compares the stored tensors with `expected`; one error lists every disagreement.
     pub fn validate(&self, expected: &[TensorSpec]) -> Result<()> {
-        let mut problems = Vec::new();
-        let mut wanted = HashSet::new();
-        for spec in expected {
-            wanted.insert(spec.name.as_str());
-            match self.tensors.get(&spec.name) {
-                None => problems.push(Mismatch::Missing {
-                    name: spec.name.clone(),
-                    shape: spec.shape.clone(),
-                }),
-                Some(e) if e.shape != spec.shape => problems.push(Mismatch::WrongShape {
-                    name: spec.name.clone(),
-                    expected: spec.shape.clone(),
-                    found: e.shape.clone(),
-                }),
-                Some(_) => {}
-            }
-        }
-        for (name, e) in &self.tensors {
-            if !wanted.contains(name.as_str()) {
-                problems.push(Mismatch::Unexpected {
-                    name: name.clone(),
-                    shape: e.shape.clone(),
-                });
-            }
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(WeightsError::Mismatch(problems))
-        }
+        let found: BTreeMap<String, Vec<usize>> = self
+            .tensors
+            .iter()
+            .map(|(n, e)| (n.clone(), e.shape.clone()))
+            .collect();
+        check_against(&found, expected)
     }
 
     /// Loads one tensor (one copy out of the mapping) converted to `dtype`.

@@ -47,6 +47,8 @@ pub enum WeightsError {
     },
     #[error("{path} is not a valid safetensors file (truncated or corrupt?): {reason}")]
     Corrupt { path: PathBuf, reason: String },
+    #[error("{path} is not a valid GGUF file (truncated or corrupt?): {reason}")]
+    BadGguf { path: PathBuf, reason: String },
     #[error("shard index {path} is invalid: {reason}")]
     BadIndex { path: PathBuf, reason: String },
     #[error("no checkpoint in {dir}: expected model.safetensors or model.safetensors.index.json")]

@@ -262,11 +262,21 @@ impl HttpClient {
 
     /// An agent for one hop to `url` (no automatic redirects).
     fn agent(&self, url: &url::Url) -> Result<ureq::Agent> {
+        self.agent_with(url, Duration::from_secs(120))
+    }
+
+    /// An agent for requests to `url`'s host with these trust and proxy settings (no automatic
+    /// redirects), waiting up to `read_timeout` for an answer: for API clients.
+    pub fn agent_for(&self, url: &str, read_timeout: Duration) -> Result<ureq::Agent> {
+        self.agent_with(&parse_url(url)?, read_timeout)
+    }
+
+    fn agent_with(&self, url: &url::Url, read_timeout: Duration) -> Result<ureq::Agent> {
         let mut b = ureq::AgentBuilder::new()
             .tls_config(self.tls.clone())
             .redirects(0)
             .timeout_connect(Duration::from_secs(30))
-            .timeout_read(Duration::from_secs(120))
+            .timeout_read(read_timeout)
             .user_agent(concat!("graspmolmo-rs/", env!("CARGO_PKG_VERSION")))
             .try_proxy_from_env(false);
         if let Some((p, var)) = self.proxy.for_url(url) {

@@ -12,6 +12,7 @@
 pub mod checkpoint;
 mod error;
 pub mod fsutil;
+pub mod gguf;
 pub mod http;
 pub mod hub;
 pub mod proposer;
@@ -37,3 +38,41 @@ impl TensorSpec {
 }
 
 pub type Result<T> = std::result::Result<T, WeightsError>;
+
+/// Compares stored tensors (name to shape) with what a model asks for; one error lists every
+/// missing, unexpected and wrongly shaped tensor.
+pub fn check_against(
+    found: &std::collections::BTreeMap<String, Vec<usize>>,
+    expected: &[TensorSpec],
+) -> Result<()> {
+    let mut problems = Vec::new();
+    let mut wanted = std::collections::HashSet::new();
+    for spec in expected {
+        wanted.insert(spec.name.as_str());
+        match found.get(&spec.name) {
+            None => problems.push(Mismatch::Missing {
+                name: spec.name.clone(),
+                shape: spec.shape.clone(),
+            }),
+            Some(s) if *s != spec.shape => problems.push(Mismatch::WrongShape {
+                name: spec.name.clone(),
+                expected: spec.shape.clone(),
+                found: s.clone(),
+            }),
+            Some(_) => {}
+        }
+    }
+    for (name, shape) in found {
+        if !wanted.contains(name.as_str()) {
+            problems.push(Mismatch::Unexpected {
+                name: name.clone(),
+                shape: shape.clone(),
+            });
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(WeightsError::Mismatch(problems))
+    }
+}

@@ -4,6 +4,8 @@
 //! yields evaluation samples (frame, cloud, candidates, label) and training examples (image,
 //! prompt, target). Nothing is loaded whole: a sample reads only its scene and view.
 
+pub mod parquet;
+pub mod pixmo;
 pub mod prism;
 pub mod synthetic;
 pub mod tar_index;

@@ -111,6 +111,22 @@ pub enum BenchCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// `graspmolmo serve`'s overhead: in-process predict on the sample scene against the same
+    /// request through a server on 127.0.0.1 (median of --requests), then requests/s at
+    /// saturation with --clients concurrent clients.
+    Serve {
+        /// Model folder or repo id (tests/fixtures/molmo-tiny-pointer works offline).
+        #[arg(long)]
+        model: String,
+        #[arg(long, default_value_t = 50)]
+        requests: usize,
+        #[arg(long, default_value_t = 8)]
+        clients: usize,
+        #[arg(long, default_value_t = 4)]
+        max_queue: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Preprocessing throughput (images/s) of each image, on the current thread.
     Preprocess {
         #[arg(long)]
@@ -132,6 +148,13 @@ pub enum BenchCommand {
 impl BenchCommand {
     pub fn run(self) -> anyhow::Result<u8> {
         match self {
+            BenchCommand::Serve {
+                model,
+                requests,
+                clients,
+                max_queue,
+                json,
+            } => super::serve::run_bench(&model, requests, clients, max_queue, json),
             BenchCommand::Robot {
                 cloud_points,
                 ik_solves,
@@ -236,7 +259,7 @@ fn bench_model(
     };
     let device = graspmolmo_model::default_device();
     let t = Instant::now();
-    let model = bench::synthetic_model(&cfg, dtype.into(), &device)?;
+    let model = bench::synthetic_model(&cfg, dtype, &device)?;
     let load_s = t.elapsed().as_secs_f64();
     let r = bench::bench_model(
         &model,

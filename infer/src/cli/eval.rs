@@ -187,7 +187,7 @@ fn load_model(model: &str, a: &EvalArgs) -> anyhow::Result<GraspPredictor> {
     };
     Ok(GraspPredictor::load(
         &ModelSource::parse(model, a.revision.as_deref()),
-        a.dtype.into(),
+        a.dtype,
         &graspmolmo_model::default_device(),
         options,
     )?)

@@ -40,7 +40,7 @@ impl GenerateCmd {
     pub fn run(self) -> anyhow::Result<u8> {
         let image = self.image.as_deref().map(open_image).transpose()?;
         let device = graspmolmo_model::default_device();
-        let runner = MolmoRunner::from_dir(&self.model, self.dtype.into(), &device)?;
+        let runner = MolmoRunner::from_dir(&self.model, self.dtype, &device)?;
         let sampling = match self.temperature {
             Some(t) => Sampling::TopP {
                 temperature: t,

@@ -7,6 +7,7 @@ use candle_core::DType;
 use clap::ValueEnum;
 use graspmolmo_data::{DepthImage, Intrinsics, RgbImage};
 use graspmolmo_infer::InferError;
+use graspmolmo_model::{Quantization, WeightFormat};
 
 pub mod bench;
 pub mod eval;
@@ -15,26 +16,37 @@ pub mod inputs;
 pub mod matching;
 pub mod predict;
 pub mod propose;
+pub mod quantize;
 pub mod robot;
 pub mod sample_scene;
+pub mod serve;
 
 /// Exit codes every subcommand shares (printed under `--help`).
 pub const EXIT_CODES: &str = "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field), 3 (predict, demo) the model's answer has no point.";
 
-/// The weights' dtype on the command line.
+/// The weights' format on the command line: a float dtype, or a weight-only quantized decoder
+/// (`q8`, `q4`; the rest in f32) made while loading or read from a `quantize` folder.
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DtypeArg {
     F32,
     Bf16,
     F16,
+    Q8,
+    Q4,
 }
 
-impl From<DtypeArg> for DType {
+impl From<DtypeArg> for WeightFormat {
     fn from(d: DtypeArg) -> Self {
-        match d {
-            DtypeArg::F32 => DType::F32,
-            DtypeArg::Bf16 => DType::BF16,
-            DtypeArg::F16 => DType::F16,
+        let (dtype, quantization) = match d {
+            DtypeArg::F32 => (DType::F32, None),
+            DtypeArg::Bf16 => (DType::BF16, None),
+            DtypeArg::F16 => (DType::F16, None),
+            DtypeArg::Q8 => (DType::F32, Some(Quantization::Q8)),
+            DtypeArg::Q4 => (DType::F32, Some(Quantization::Q4)),
+        };
+        WeightFormat {
+            dtype,
+            quantization,
         }
     }
 }

@@ -15,6 +15,9 @@ use super::{open_image, DtypeArg};
 /// Exit code of `predict` when an answer holds no point (the `NoPoint` outcome).
 pub const EXIT_NO_POINT: u8 = 3;
 
+/// Exit code of `predict --server` when the server is busy (503; sysexits' EX_TEMPFAIL: retry).
+pub const EXIT_BUSY: u8 = 75;
+
 /// `graspmolmo predict`.
 #[derive(clap::Args)]
 pub struct PredictCmd {
@@ -43,6 +46,16 @@ pub struct PredictCmd {
     predict: PredictArgs,
     #[command(flatten)]
     proposer: ProposerArgs,
+    /// Send the inputs to a running `graspmolmo serve` (http://127.0.0.1:8080) instead of loading
+    /// a model here; --model, --revision and --dtype are then the server's. Exit 75 when it is busy.
+    #[arg(long)]
+    server: Option<String>,
+    /// Bearer token file of the server (default: $GRASPMOLMO_SERVER_TOKEN).
+    #[arg(long, requires = "server")]
+    server_token_file: Option<PathBuf>,
+    /// How long to wait for the server's answer.
+    #[arg(long, default_value = "300s", value_parser = super::serve::parse_duration, requires = "server")]
+    server_timeout: std::time::Duration,
 }
 
 /// `graspmolmo demo`.
@@ -76,7 +89,24 @@ impl PredictCmd {
             task,
             predict,
             proposer,
+            server,
+            server_token_file,
+            server_timeout,
         } = self;
+        if let Some(url) = server {
+            return predict_remote(
+                &url,
+                server_token_file.as_deref(),
+                server_timeout,
+                &frame,
+                grasps.as_deref(),
+                grasps_frame,
+                grasps_convention,
+                &task,
+                &predict,
+                &proposer,
+            );
+        }
         use graspmolmo_data::Intrinsics;
         use graspmolmo_infer::proposer::{FileProposer, GraspConvention, ProposerScene};
         use graspmolmo_infer::GraspProposer;
@@ -278,7 +308,7 @@ fn predict_and_report(
     args: &PredictArgs,
 ) -> anyhow::Result<u8> {
     use graspmolmo_data::{PromptTemplate, RgbdFrame};
-    use graspmolmo_infer::{FrameRef, GraspPredictor, Outcome, PredictOptions};
+    use graspmolmo_infer::{FrameRef, GraspPredictor, PredictOptions};
     use graspmolmo_weights::hub::ModelSource;
     let SceneFiles {
         rgb,
@@ -335,7 +365,7 @@ fn predict_and_report(
     let device = graspmolmo_model::default_device();
     let predictor = GraspPredictor::load(
         &ModelSource::parse(model, revision),
-        args.dtype.into(),
+        args.dtype,
         &device,
         options,
     )?;
@@ -349,41 +379,57 @@ fn predict_and_report(
         &task_refs,
         &[candidates],
     )?;
+    report(&preds, rgb, k, proposals.as_deref(), args)
+}
+
+/// Writes `--out` (prediction.json, overlays, proposals) and prints the predictions; returns
+/// the exit code. `proposals`: the candidates Contact-GraspNet proposed here (drawn under the
+/// match).
+fn report(
+    preds: &[graspmolmo_infer::Prediction],
+    rgb: &RgbImage,
+    k: &graspmolmo_data::Intrinsics,
+    proposals: Option<&[graspmolmo_infer::Proposal]>,
+    args: &PredictArgs,
+) -> anyhow::Result<u8> {
+    use graspmolmo_infer::Outcome;
+    let gripper = graspmolmo_infer::matcher::MatchOptions::default().gripper;
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-        if let Some(p) = &proposals {
+        if let Some(p) = proposals {
             propose::write_proposal_files(out, p)?;
         }
         let json = if preds.len() == 1 {
             serde_json::to_vec_pretty(&preds[0])?
         } else {
-            serde_json::to_vec_pretty(&preds)?
+            serde_json::to_vec_pretty(preds)?
         };
         graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json)
             .map_err(InferError::from)?;
         for (i, p) in preds.iter().enumerate() {
             let (ranking, chosen) = match &p.outcome {
-                Outcome::Chosen { index, ranking, .. } => {
-                    (ranking.as_slice(), Some(&candidates[*index]))
-                }
+                Outcome::Chosen { ranking, pose, .. } => (
+                    ranking.as_slice(),
+                    Some(graspmolmo_data::CameraFromGrasp::from_matrix_unchecked(
+                        *pose,
+                    )),
+                ),
                 Outcome::NoPoint { .. } => (&[][..], None),
             };
-            let base = match &proposals {
-                Some(_) => graspmolmo_infer::draw::draw_grasps(
-                    rgb,
-                    k,
-                    candidates,
-                    &predictor.options.matching.gripper,
-                ),
+            let base = match proposals {
+                Some(props) => {
+                    let poses: Vec<_> = props.iter().map(|p| p.pose).collect();
+                    graspmolmo_infer::draw::draw_grasps(rgb, k, &poses, &gripper)
+                }
                 None => rgb.clone(),
             };
             let drawn = graspmolmo_infer::draw::draw_match(
                 &base,
                 k,
                 ranking,
-                chosen,
+                chosen.as_ref(),
                 p.point.as_ref().and_then(|q| q.pixel),
-                &predictor.options.matching.gripper,
+                &gripper,
             );
             let name = if i == 0 {
                 "overlay.png".to_string()
@@ -397,7 +443,7 @@ fn predict_and_report(
             .map_err(InferError::from)?;
         }
     }
-    for p in &preds {
+    for p in preds {
         if let Outcome::Chosen { warnings, .. } = &p.outcome {
             for w in warnings {
                 eprintln!("warning ({}): {w}", p.task);
@@ -408,10 +454,10 @@ fn predict_and_report(
         if preds.len() == 1 {
             println!("{}", serde_json::to_string(&preds[0])?);
         } else {
-            println!("{}", serde_json::to_string(&preds)?);
+            println!("{}", serde_json::to_string(preds)?);
         }
     } else {
-        for p in &preds {
+        for p in preds {
             println!("task: {}", p.task);
             match &p.outcome {
                 Outcome::Chosen { index, pose, .. } => {
@@ -446,8 +492,93 @@ fn predict_and_report(
     })
 }
 
+/// `predict --server`: the same inputs as a request to a running server, the same output.
+#[allow(clippy::too_many_arguments)]
+fn predict_remote(
+    url: &str,
+    token_file: Option<&Path>,
+    timeout: std::time::Duration,
+    frame: &FrameArgs,
+    grasps: Option<&Path>,
+    grasps_frame: GraspsFrame,
+    grasps_convention: GraspsConvention,
+    tasks: &[String],
+    args: &PredictArgs,
+    proposer: &ProposerArgs,
+) -> anyhow::Result<u8> {
+    use graspmolmo_infer::api::{self, Base64};
+    use graspmolmo_infer::client::{Client, ClientError};
+    let read = |p: &Path, what: &'static str| -> anyhow::Result<Vec<u8>> {
+        Ok(std::fs::read(p).map_err(|e| InferError::Argument {
+            what,
+            why: format!("{}: {e}", p.display()),
+        })?)
+    };
+    let token = match token_file {
+        Some(p) => Some(
+            String::from_utf8_lossy(&read(p, "server-token-file")?)
+                .trim()
+                .to_string(),
+        ),
+        None => std::env::var("GRASPMOLMO_SERVER_TOKEN").ok(),
+    };
+    // Read and checked here too: the overlays need them, and a bad file fails before sending.
+    let rgb = open_image(&frame.rgb)?;
+    let k = graspmolmo_data::Intrinsics::from_file(&frame.intrinsics).map_err(InferError::from)?;
+    let intrinsics: serde_json::Value =
+        serde_json::from_slice(&read(&frame.intrinsics, "intrinsics")?).map_err(|e| {
+            InferError::Argument {
+                what: "intrinsics",
+                why: format!("{}: {e}", frame.intrinsics.display()),
+            }
+        })?;
+    let o = &proposer;
+    let req = api::PredictRequest {
+        rgb: Base64(read(&frame.rgb, "rgb")?),
+        depth: Base64(read(&frame.depth, "depth")?),
+        depth_scale: frame.depth_scale,
+        depth_8bit: frame.depth_8bit,
+        intrinsics,
+        tasks: tasks.to_vec(),
+        candidates: grasps
+            .map(|g| read(g, "grasps").map(|b| api::CandidateFiles::Shared(Base64(b))))
+            .transpose()?,
+        candidates_frame: match grasps_frame {
+            GraspsFrame::Camera => api::CandidatesFrame::Camera,
+            GraspsFrame::World => api::CandidatesFrame::World,
+        },
+        candidates_convention: match grasps_convention {
+            GraspsConvention::Acronym => api::CandidatesConvention::Acronym,
+            GraspsConvention::Taskgrasp => api::CandidatesConvention::Taskgrasp,
+        },
+        camera_pose: o.camera_pose()?.map(|p| p.m),
+        propose: grasps.is_none(),
+        proposer: o.request_options(),
+        template: Some(args.template.clone()),
+        max_new_tokens: Some(args.max_new_tokens),
+        max_fallback_distance: args.max_fallback_distance,
+    };
+    let client = Client::new(url, token, timeout).map_err(|e| InferError::Argument {
+        what: "server",
+        why: e.to_string(),
+    })?;
+    match client.predict(&req) {
+        Ok(preds) => report(&preds, &rgb, &k, None, args),
+        Err(e @ ClientError::Busy { .. }) => {
+            eprintln!("error: {e}");
+            Ok(EXIT_BUSY)
+        }
+        Err(e) if e.is_bad_input() => Err(InferError::Argument {
+            what: "request",
+            why: e.to_string(),
+        }
+        .into()),
+        Err(e) => Err(e.into()),
+    }
+}
+
 /// The sample scene's files, built into the binary (`assets/sample-scene`, made by `graspmolmo sample-scene`).
-const SAMPLE_SCENE: [&[u8]; 5] = [
+pub const SAMPLE_SCENE: [&[u8]; 5] = [
     include_bytes!("../../../assets/sample-scene/rgb.png"),
     include_bytes!("../../../assets/sample-scene/depth.png"),
     include_bytes!("../../../assets/sample-scene/intrinsics.json"),

@@ -40,15 +40,19 @@ pub struct ProposerArgs {
 }
 
 impl ProposerArgs {
-    fn options(&self) -> ProposeOptions {
-        ProposeOptions {
+    /// The options as the service's request carries them (one definition of the mapping).
+    pub fn request_options(&self) -> graspmolmo_infer::api::ProposerOptions {
+        graspmolmo_infer::api::ProposerOptions {
             threshold: self.threshold,
             top_k: self.top_k,
             seed: self.seed,
             collision_filter: self.collision_filter,
             collision_clearance: self.collision_clearance,
-            ..Default::default()
         }
+    }
+
+    fn options(&self) -> ProposeOptions {
+        self.request_options().to_options()
     }
 
     /// The checkpoint path: the flag, else the environment or the cache (typed error otherwise).
@@ -266,15 +270,25 @@ pub fn run_propose(a: &ProposeArgs) -> anyhow::Result<u8> {
         .map_err(InferError::from)?;
     }
     if json {
+        /// Serialized as a struct (not through `json!`), so f32 values print as f32, exactly as
+        /// the service's `/v1/propose` prints them.
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            grasps: &'a [Proposal],
+            world_from_camera: [[f64; 4]; 4],
+            points_used: usize,
+            collisions_removed: usize,
+            out: &'a Path,
+        }
         println!(
             "{}",
-            serde_json::json!({
-                "grasps": run.proposals,
-                "world_from_camera": run.world_from_camera.m,
-                "points_used": run.points_used,
-                "collisions_removed": run.collisions_removed,
-                "out": out,
-            })
+            serde_json::to_string(&Out {
+                grasps: &run.proposals,
+                world_from_camera: run.world_from_camera.m,
+                points_used: run.points_used,
+                collisions_removed: run.collisions_removed,
+                out,
+            })?
         );
     } else {
         println!(

@@ -4,25 +4,134 @@
 use std::path::{Path, PathBuf};
 
 use graspmolmo_data::RgbImage;
+use graspmolmo_infer::grasp_plan::plan_prediction;
 use graspmolmo_infer::InferError;
 use graspmolmo_robot::calibration::{isometry, matrix, HandEye};
 use graspmolmo_robot::fr3::{
     flange_from_hand, hand_from_tcp, Fr3, JointLimits, Joints, DOF, READY,
 };
 use graspmolmo_robot::log::EpisodeLog;
-use graspmolmo_robot::plan::{plan_grasp, GripperCommand, PlanConfig, Step};
-use graspmolmo_robot::sim::{Robot, SimRobot};
-use graspmolmo_robot::RobotError;
+use graspmolmo_robot::plan::{plan_grasp, plan_move, GripperCommand, PlanConfig, Step};
+use graspmolmo_robot::sim::SimRobot;
+use graspmolmo_robot::{Robot, RobotError, RobotState};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 /// Exit code of `execute` when the plan is refused by a safety check (nothing moved).
 pub const EXIT_REFUSED: u8 = 4;
+
+/// Exit code of `execute` when everything ran but the hand closed on nothing.
+pub const EXIT_EMPTY_GRASP: u8 = 3;
+
+/// Exit code when the robot stopped a motion (a reflex, or the connection failed); run
+/// `graspmolmo robot recover` before the next motion. The executor never retries on its own.
+pub const EXIT_FAULT: u8 = 5;
+
+/// Which arm to drive and how to reach it.
+#[derive(clap::Args, Clone)]
+pub struct BackendArgs {
+    /// Backend: sim (the kinematic simulation) or fr3 (a Franka FR3 over FCI, or a server
+    /// speaking its protocol, such as franka-sim).
+    #[arg(long, default_value = "sim")]
+    pub robot: String,
+    /// Address of the FR3's control box (with --robot fr3).
+    #[arg(long)]
+    pub host: Option<String>,
+    /// enforce (real-time scheduling on a PREEMPT_RT kernel, as the real arm needs) or ignore
+    /// (a simulator or a bench).
+    #[arg(long, default_value = "enforce")]
+    pub realtime: String,
+    /// Safety profile JSON: collision thresholds, joint and Cartesian impedances, gripper speed
+    /// and force (conservative defaults: the robot stops on 20 Nm / 20 N of unexpected load).
+    #[arg(long)]
+    pub safety: Option<PathBuf>,
+    /// FCI version: auto (FR3 v10, falling back to FER v5), 10 or 5.
+    #[arg(long, default_value = "auto")]
+    pub fci_version: String,
+}
+
+impl BackendArgs {
+    pub fn is_sim(&self) -> bool {
+        self.robot == "sim"
+    }
+
+    /// Checks the flags without connecting.
+    pub fn check(&self) -> anyhow::Result<()> {
+        match self.robot.as_str() {
+            "sim" => Ok(()),
+            "fr3" if self.host.is_some() => Ok(()),
+            "fr3" => Err(arg(
+                "host",
+                "--robot fr3 needs --host ADDR (the control box)".into(),
+            )),
+            other => Err(arg("robot", format!("{other:?} is not sim or fr3"))),
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match (&self.host, self.is_sim()) {
+            (Some(h), false) => format!("the FR3 at {h}"),
+            _ => "the simulated FR3".into(),
+        }
+    }
+
+    /// The backend, connected (a real arm: version checked, safety profile applied).
+    pub fn connect(&self, arm: &Fr3, gripper: bool) -> anyhow::Result<Box<dyn Robot>> {
+        self.check()?;
+        if self.is_sim() {
+            return Ok(Box::new(SimRobot::new(arm.clone(), READY)));
+        }
+        connect_fr3(self, gripper)
+    }
+}
+
+#[cfg(feature = "fr3")]
+fn connect_fr3(b: &BackendArgs, gripper: bool) -> anyhow::Result<Box<dyn Robot>> {
+    use graspmolmo_robot::fci::{FciVersion, Fr3Robot, Realtime, SafetyProfile};
+    let realtime = match b.realtime.as_str() {
+        "enforce" => Realtime::Enforce,
+        "ignore" => Realtime::Ignore,
+        other => {
+            return Err(arg(
+                "realtime",
+                format!("{other:?} is not enforce or ignore"),
+            ))
+        }
+    };
+    let version = match b.fci_version.as_str() {
+        "auto" => FciVersion::Auto,
+        "10" | "v10" | "fr3" => FciVersion::Fr3,
+        "5" | "v5" | "fer" => FciVersion::Fer,
+        other => {
+            return Err(arg(
+                "fci-version",
+                format!("{other:?} is not auto, 10 or 5"),
+            ))
+        }
+    };
+    let profile = match &b.safety {
+        Some(p) => SafetyProfile::from_file(p).map_err(robot_err)?,
+        None => SafetyProfile::default(),
+    };
+    let host = b.host.clone().unwrap_or_default();
+    let r = Fr3Robot::connect(&host, version, realtime, profile, gripper).map_err(robot_err)?;
+    tracing::info!("connected to {host}: FCI version {}", r.server_version());
+    Ok(Box::new(r))
+}
+
+#[cfg(not(feature = "fr3"))]
+fn connect_fr3(_: &BackendArgs, _: bool) -> anyhow::Result<Box<dyn Robot>> {
+    Err(arg(
+        "robot",
+        "this build has no FR3 backend (feature fr3)".into(),
+    ))
+}
 
 use super::bad_arg as arg;
 
 fn robot_err(e: RobotError) -> anyhow::Error {
     match e {
         RobotError::Input { what, why } => arg(what, why),
+        RobotError::Version(why) => arg("fci-version", why),
         RobotError::Log { path, why } => arg("log", format!("{}: {why}", path.display())),
         other => anyhow::Error::new(other),
     }
@@ -153,26 +262,10 @@ fn chosen_grasp(path: &Path) -> anyhow::Result<Isometry3<f64>> {
         .map_err(|e| arg("prediction", format!("{}: {e}", path.display())))?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| arg("prediction", format!("{}: {e}", path.display())))?;
-    let p = if v.is_array() { &v[0] } else { &v };
-    let outcome = &p["outcome"];
-    if outcome["status"].as_str() != Some("chosen") {
-        return Err(arg(
-            "prediction",
-            format!(
-                "{} has no chosen grasp (outcome {}): nothing to execute",
-                path.display(),
-                outcome["status"].as_str().unwrap_or("missing")
-            ),
-        ));
-    }
-    let m: [[f64; 4]; 4] = serde_json::from_value(outcome["pose"].clone()).map_err(|e| {
-        arg(
-            "prediction",
-            format!("{}: outcome.pose is not a 4x4 matrix: {e}", path.display()),
-        )
-    })?;
-    isometry(&m, "chosen grasp pose")
-        .map_err(|e| arg("prediction", format!("{}: {e}", path.display())))
+    Ok(graspmolmo_infer::grasp_plan::chosen_grasp(
+        &v,
+        &path.display().to_string(),
+    )?)
 }
 
 /// `graspmolmo execute`: a prediction's chosen grasp, run on a Franka FR3.
@@ -184,12 +277,14 @@ pub struct ExecuteArgs {
     /// Hand-eye calibration JSON: {"type": "eye_to_hand", "base_from_camera": 4x4} or {"type": "eye_in_hand", "flange_from_camera": 4x4, "capture_joints": [7]}.
     #[arg(long)]
     pub calibration: PathBuf,
-    /// Execution backend: sim (the real FR3 backend comes later).
-    #[arg(long, default_value = "sim")]
-    pub robot: String,
-    /// Plan and check only.
+    #[command(flatten)]
+    pub backend: BackendArgs,
+    /// Plan and check only (on a real arm: read its joints, move nothing).
     #[arg(long)]
     pub dry_run: bool,
+    /// Move a real arm without asking.
+    #[arg(long)]
+    pub yes: bool,
     /// Write the episode to this MCAP file (its folder must exist).
     #[arg(long)]
     pub log: Option<PathBuf>,
@@ -231,6 +326,61 @@ pub enum RobotCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The measured state of an arm: joints q, flange pose (base frame), robot mode, active error
+    /// flags and the hand's width. Nothing moves.
+    State {
+        #[command(flatten)]
+        backend: BackendArgs,
+        #[arg(long)]
+        limits: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Moves the arm to the ready pose along a checked jerk-limited joint trajectory from its
+    /// measured joints (asks first unless --yes).
+    Home {
+        #[command(flatten)]
+        backend: BackendArgs,
+        #[arg(long)]
+        limits: Option<PathBuf>,
+        /// Move without asking.
+        #[arg(long)]
+        yes: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The Franka Hand: home (calibrate the width range), open, move to --width, or grasp
+    /// (--width of the object, default: anything between the fingers).
+    Gripper {
+        #[command(flatten)]
+        backend: BackendArgs,
+        #[arg(value_enum)]
+        action: GripperAction,
+        /// Finger opening (m) for move; object width for grasp.
+        #[arg(long)]
+        width: Option<f64>,
+        /// Move the fingers without asking.
+        #[arg(long)]
+        yes: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Acknowledges a reflex or fault (libfranka's automatic error recovery); nothing moves.
+    Recover {
+        #[command(flatten)]
+        backend: BackendArgs,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// What `graspmolmo robot gripper` does.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum GripperAction {
+    Home,
+    Open,
+    Move,
+    Grasp,
 }
 
 impl RobotCommand {
@@ -247,21 +397,190 @@ impl RobotCommand {
                 limits,
                 json,
             } => run_ik(&pose, seed.as_ref(), limits.as_deref(), json),
+            RobotCommand::State {
+                backend,
+                limits,
+                json,
+            } => run_state(&backend, limits.as_deref(), json),
+            RobotCommand::Home {
+                backend,
+                limits,
+                yes,
+                json,
+            } => run_home(&backend, limits.as_deref(), yes, json),
+            RobotCommand::Gripper {
+                backend,
+                action,
+                width,
+                yes,
+                json,
+            } => run_gripper(&backend, action, width, yes, json),
+            RobotCommand::Recover { backend, json } => {
+                let mut r = backend.connect(&Fr3::default(), false)?;
+                r.recover().map_err(robot_err)?;
+                let st = r.state().map_err(robot_err)?;
+                if json {
+                    println!(
+                        "{}",
+                        serde_json::json!({"status": "recovered", "mode": st.mode, "errors": st.errors})
+                    );
+                } else {
+                    println!("{}: errors cleared (mode {})", backend.describe(), st.mode);
+                }
+                Ok(0)
+            }
         }
     }
 }
 
-/// `graspmolmo execute`: every check runs before anything moves or any file is written.
-pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
-    if a.robot != "sim" {
-        return Err(arg(
-            "robot",
-            format!(
-                "{:?}: only `sim` is available (the real FR3 backend is not built yet)",
-                a.robot
-            ),
-        ));
+/// `graspmolmo robot state`.
+fn run_state(b: &BackendArgs, limits: Option<&Path>, json: bool) -> anyhow::Result<u8> {
+    let a = arm(limits)?;
+    let mut r = b.connect(&a, true)?;
+    let st = r.state().map_err(robot_err)?;
+    let flange = a.flange(&st.joints);
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"robot": b.describe(), "q": st.joints, "dq": st.velocities,
+                "flange": matrix(&flange), "tcp": matrix(&a.tcp(&st.joints)), "mode": st.mode,
+                "errors": st.errors, "gripper_width_m": finite(st.gripper_width)})
+        );
+    } else {
+        let q: Vec<String> = st.joints.iter().map(|v| format!("{v:.4}")).collect();
+        let p = flange.translation.vector;
+        println!("{}: mode {}", b.describe(), st.mode);
+        println!("  q (rad): {}", q.join(","));
+        println!(
+            "  flange (m): {:.4} {:.4} {:.4}, {:.4} rad from identity",
+            p.x,
+            p.y,
+            p.z,
+            flange.rotation.angle()
+        );
+        println!(
+            "  errors: {}",
+            if st.errors.is_empty() {
+                "none".to_string()
+            } else {
+                st.errors.join(", ")
+            }
+        );
+        if st.gripper_width.is_finite() {
+            println!("  hand width (m): {:.4}", st.gripper_width);
+        }
     }
+    Ok(0)
+}
+
+/// NaN (no hand) as JSON null.
+fn finite(v: f64) -> Option<f64> {
+    v.is_finite().then_some(v)
+}
+
+/// `graspmolmo robot home`.
+fn run_home(b: &BackendArgs, limits: Option<&Path>, yes: bool, json: bool) -> anyhow::Result<u8> {
+    let a = arm(limits)?;
+    let mut r = b.connect(&a, false)?;
+    let q0 = r.state().map_err(robot_err)?.commanded;
+    let off = (0..DOF)
+        .map(|j| (q0[j] - READY[j]).abs())
+        .fold(0.0, f64::max);
+    let mut duration = 0.0;
+    if off > 1e-4 {
+        let t = plan_move(&a, &q0, &READY, &PlanConfig::default()).map_err(robot_err)?;
+        duration = t.duration();
+        if !b.is_sim() {
+            eprintln!(
+                "plan for {}: {duration:.2} s to the ready pose from {q0:?}",
+                b.describe()
+            );
+            confirm(yes, "move to the ready pose")?;
+        }
+        r.execute(&t, &mut |_| {}).map_err(robot_err)?;
+    }
+    let q = r.state().map_err(robot_err)?.joints;
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"status": "home", "q": q, "moved_s": duration})
+        );
+    } else {
+        println!(
+            "{} is at the ready pose ({duration:.2} s of motion)",
+            b.describe()
+        );
+    }
+    Ok(0)
+}
+
+/// `graspmolmo robot gripper`.
+fn run_gripper(
+    b: &BackendArgs,
+    action: GripperAction,
+    width: Option<f64>,
+    yes: bool,
+    json: bool,
+) -> anyhow::Result<u8> {
+    let cfg = PlanConfig::default();
+    let command = match (action, width) {
+        (GripperAction::Home, _) => None,
+        (GripperAction::Open, _) => Some(GripperCommand::Move {
+            width: cfg.open_width,
+            speed: cfg.grasp_speed,
+        }),
+        (GripperAction::Move, Some(w)) => Some(GripperCommand::Move {
+            width: w,
+            speed: cfg.grasp_speed,
+        }),
+        (GripperAction::Move, None) => {
+            return Err(arg("width", "gripper move needs --width (m)".into()))
+        }
+        (GripperAction::Grasp, w) => Some(GripperCommand::Grasp {
+            width: w.unwrap_or(0.0),
+            speed: cfg.grasp_speed,
+            force: cfg.grasp_force,
+        }),
+    };
+    let mut r = b.connect(&Fr3::default(), true)?;
+    if !b.is_sim() {
+        confirm(yes, "move the fingers")?;
+    }
+    let ok = match &command {
+        None => r.home_gripper().map(|()| true),
+        Some(c) => r.gripper(c),
+    }
+    .map_err(robot_err)?;
+    let width = r.state().map_err(robot_err)?.gripper_width;
+    let grasped = matches!(action, GripperAction::Grasp).then_some(ok);
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"status": "done", "ok": ok, "grasped": grasped, "width_m": finite(width)})
+        );
+    } else {
+        println!(
+            "{}: width {:.4} m{}",
+            b.describe(),
+            width,
+            match grasped {
+                Some(true) => ", object grasped",
+                Some(false) => ", nothing grasped",
+                None => "",
+            }
+        );
+    }
+    Ok(if grasped == Some(false) {
+        EXIT_EMPTY_GRASP
+    } else {
+        0
+    })
+}
+
+/// `graspmolmo execute`: every check runs before anything moves or any file is written; on a
+/// real arm the plan starts at the measured joints and needs `--yes` (or a typed `yes`).
+pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
+    a.backend.check()?;
     if let Some(log) = &a.log {
         let dir = log
             .parent()
@@ -277,8 +596,6 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
     let fr3 = arm(a.limits.as_deref())?;
     let camera_from_grasp = chosen_grasp(&a.prediction)?;
     let hand_eye = HandEye::from_file(&a.calibration).map_err(robot_err)?;
-    let base_from_camera = hand_eye.base_from_camera(&fr3);
-    let base_from_grasp = base_from_camera * camera_from_grasp;
     let (k, depth) = a.frame.load()?;
     let rgb = a
         .rgb
@@ -286,21 +603,22 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         .map(RgbImage::open)
         .transpose()
         .map_err(InferError::from)?;
-    let cloud_base: Option<Vec<[f64; 3]>> = match (&depth, &k) {
-        (Some(d), Some(k)) => Some(
-            d.to_cloud(k)
-                .points
-                .iter()
-                .map(|p| {
-                    let q = base_from_camera * nalgebra::Point3::new(p[0], p[1], p[2]);
-                    [q.x, q.y, q.z]
-                })
-                .collect(),
-        ),
+    let mut robot = a.backend.connect(&fr3, true)?;
+    // Plans start where the controller holds the arm (q_d), not at the sagging measured q.
+    let start = robot.state().map_err(robot_err)?.commanded;
+    let cloud_camera = match (&depth, &k) {
+        (Some(d), Some(k)) => Some(d.to_cloud(k)),
         _ => None,
     };
     let cfg = PlanConfig::default();
-    let plan = match plan_grasp(&fr3, &READY, &base_from_grasp, cloud_base.as_deref(), &cfg) {
+    let planned = match plan_prediction(
+        &fr3,
+        &start,
+        &camera_from_grasp,
+        &hand_eye,
+        cloud_camera.as_ref(),
+        &cfg,
+    ) {
         Ok(p) => p,
         Err(e @ (RobotError::Refused(_) | RobotError::Unreachable { .. })) => {
             eprintln!("error: {e}\nnothing was moved");
@@ -314,25 +632,21 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         }
         Err(e) => return Err(robot_err(e)),
     };
-    let summary: Vec<serde_json::Value> = plan
-        .steps
-        .iter()
-        .map(|s| match s {
-            Step::Move { name, trajectory } => serde_json::json!({"move": name, "duration_s": trajectory.duration(), "samples": trajectory.positions.len()}),
-            Step::Gripper(c) => serde_json::to_value(c).unwrap_or_default(),
-        })
-        .collect();
+    let summary = planned.steps_summary();
+    let (plan, base_from_camera, base_from_grasp, cloud_base) = (
+        &planned.plan,
+        planned.base_from_camera,
+        planned.base_from_grasp,
+        &planned.cloud_base,
+    );
     if a.dry_run {
         if a.json {
-            println!(
-                "{}",
-                serde_json::json!({"status": "planned", "dry_run": true, "steps": summary,
-                "base_from_grasp": matrix(&base_from_grasp), "grasp_joints": plan.grasp})
-            );
+            println!("{}", planned.dry_run_json());
         } else {
             println!(
-                "plan OK (dry run, nothing moved): {:.2} s of motion",
-                plan.duration()
+                "plan OK (dry run, nothing moved): {:.2} s of motion from {:?}",
+                plan.duration(),
+                start
             );
             for s in &summary {
                 println!("  {s}");
@@ -340,7 +654,19 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         }
         return Ok(0);
     }
-    let mut robot = SimRobot::new(fr3.clone(), READY);
+    if !a.backend.is_sim() {
+        eprintln!(
+            "plan for {}: {:.2} s of motion, {} steps, from {:?}",
+            a.backend.describe(),
+            plan.duration(),
+            plan.steps.len(),
+            start
+        );
+        for s in &summary {
+            eprintln!("  {s}");
+        }
+        confirm(a.yes, "execute this plan")?;
+    }
     let mut log = a
         .log
         .as_deref()
@@ -365,10 +691,13 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         l.event(0, 2, "plan checked; executing")
             .map_err(robot_err)?;
     }
+    let t0 = robot.state().map_err(robot_err)?.time;
+    let stamp = |t: f64| ((t - t0).max(0.0) * 1e9) as u64;
     let mut result: Result<(), RobotError> = Ok(());
     let mut grasped = false;
+    let mut moves = Vec::new();
     for step in &plan.steps {
-        let now = (robot.state().time * 1e9) as u64;
+        let now = stamp(robot.state().map_err(robot_err)?.time);
         match step {
             Step::Move { name, trajectory } => {
                 if let Some(l) = log.as_mut() {
@@ -376,9 +705,9 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
                 }
                 let mut tick = 0usize;
                 let mut err = None;
-                let mut observer = |s: &graspmolmo_robot::sim::RobotState| {
+                let mut observer = |s: &RobotState| {
                     if let Some(l) = log.as_mut() {
-                        let t = (s.time * 1e9) as u64;
+                        let t = stamp(s.time);
                         if let Err(e) = l.joints(t, s) {
                             err = Some(e);
                         }
@@ -393,13 +722,30 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
                     result = Err(e);
                     break;
                 }
-                if let Err(e) = r {
-                    result = Err(e);
-                    break;
+                match r {
+                    Err(e) => {
+                        result = Err(e);
+                        break;
+                    }
+                    Ok(x) => {
+                        let measured = robot.state().map_err(robot_err)?.joints;
+                        let planned = *trajectory.positions.last().unwrap_or(&measured);
+                        let (dp, dr) = pose_error(&fr3.flange(&planned), &fr3.flange(&measured));
+                        moves.push(serde_json::json!({"move": name, "planned_end": planned,
+                            "measured_end": measured, "flange_error_m": dp, "flange_error_rad": dr,
+                            "max_tracking_error_rad": x.max_tracking_error, "lost_cycles": x.lost_cycles}));
+                    }
                 }
             }
             Step::Gripper(c) => {
-                let ok = robot.gripper(c).map_err(robot_err)?;
+                let r = robot.gripper(c);
+                let ok = match r {
+                    Ok(ok) => ok,
+                    Err(e) => {
+                        result = Err(e);
+                        break;
+                    }
+                };
                 if matches!(c, GripperCommand::Grasp { .. }) {
                     grasped = ok;
                 }
@@ -408,41 +754,102 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
                         GripperCommand::Move { .. } => "move",
                         GripperCommand::Grasp { .. } => "grasp",
                     };
-                    l.gripper(now, robot.state().gripper_width, name, grasped)
-                        .map_err(robot_err)?;
+                    let width = robot.state().map_err(robot_err)?.gripper_width;
+                    l.gripper(now, width, name, grasped).map_err(robot_err)?;
                 }
             }
         }
     }
     if let Err(e) = result {
         robot.stop();
-        drop(log); // unfinished: removed
-        return Err(anyhow::Error::new(e));
+        let st = robot.state().ok();
+        if let Some(mut l) = log.take() {
+            // The log stays complete and readable: the fault, the robot's flags, then the end.
+            let t = st.as_ref().map_or(0, |s| stamp(s.time));
+            let flags = st.as_ref().map(|s| s.errors.join(", ")).unwrap_or_default();
+            let _ = l.event(
+                t,
+                4,
+                &format!(
+                    "{e}{}",
+                    if flags.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" [robot flags: {flags}]")
+                    }
+                ),
+            );
+            let _ = l.finish();
+        }
+        if a.json {
+            println!(
+                "{}",
+                serde_json::json!({"status": "fault", "error": e.to_string(), "moves": moves,
+                    "robot_errors": st.map(|s| s.errors)})
+            );
+        }
+        if matches!(e, RobotError::Fault(_) | RobotError::Communication(_)) {
+            eprintln!("error: {e}\nthe motion stopped; run `graspmolmo robot recover` before the next one");
+            return Ok(EXIT_FAULT);
+        }
+        return Err(robot_err(e));
     }
+    let st = robot.state().map_err(robot_err)?;
     let written: Option<PathBuf> = match log {
         Some(mut l) => {
-            let end = (robot.state().time * 1e9) as u64;
-            l.event(end, 2, "done").map_err(robot_err)?;
+            l.event(stamp(st.time), 2, "done").map_err(robot_err)?;
             Some(l.finish().map_err(robot_err)?)
         }
         None => None,
     };
-    let st = robot.state();
     if a.json {
         println!(
             "{}",
-            serde_json::json!({"status": "executed", "steps": summary, "duration_s": st.time,
-            "final_joints": st.joints, "grasped": grasped, "log": written})
+            serde_json::json!({"status": "executed", "steps": summary, "moves": moves,
+            "duration_s": st.time - t0, "final_joints": st.joints, "grasped": grasped, "log": written})
         );
     } else {
         println!(
-            "executed on the simulated FR3: {:.2} s, object {}{}",
-            st.time,
-            if grasped { "grasped" } else { "not grasped" },
+            "executed on {}: {:.2} s, object {}{}",
+            a.backend.describe(),
+            st.time - t0,
+            if grasped {
+                "grasped"
+            } else {
+                "not grasped (empty grasp)"
+            },
             written.map_or(String::new(), |p| format!("; log {}", p.display()))
         );
     }
-    Ok(0)
+    Ok(if grasped { 0 } else { EXIT_EMPTY_GRASP })
+}
+
+/// Position (m) and rotation (rad) difference of two poses.
+fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    let d = a.inverse() * b;
+    (d.translation.vector.norm(), d.rotation.angle())
+}
+
+/// Asks before the arm moves: `--yes`, or `yes` typed on a terminal; refused otherwise.
+fn confirm(yes: bool, what: &str) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    if yes {
+        return Ok(());
+    }
+    if !std::io::stdin().is_terminal() {
+        return Err(arg(
+            "yes",
+            format!("the arm would move: pass --yes to {what} (stdin is not a terminal to ask on)"),
+        ));
+    }
+    eprint!("{what}? The arm will move. Type yes to continue: ");
+    let mut line = String::new();
+    std::io::stdin().read_line(&mut line)?;
+    if line.trim() == "yes" {
+        Ok(())
+    } else {
+        Err(arg("yes", "not confirmed; nothing moved".into()))
+    }
 }
 
 /// `graspmolmo bench robot`: IK throughput on random reachable poses (seeded near the answer, as

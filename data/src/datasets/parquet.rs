@@ -1,0 +1,361 @@
+//! Parquet files of a dataset folder (the Hugging Face layout `data/<split>-*.parquet`), read row
+//! group by row group with only the columns asked for, and cell accessors that accept the Arrow
+//! types Hugging Face writes (utf8 or large/view strings, lists, f32/f64/int numbers, image
+//! structs `{bytes, path}`).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
+use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_schema::DataType;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+
+use crate::{DataError, Result};
+
+/// The parquet files of a folder and their row groups (footers only).
+#[derive(Debug)]
+pub struct ParquetFiles {
+    pub files: Vec<PathBuf>,
+    /// (file, row group, rows, first global row).
+    groups: Vec<(usize, usize, usize, usize)>,
+    rows: usize,
+}
+
+pub(crate) fn bad(path: &Path, reason: impl std::fmt::Display) -> DataError {
+    DataError::Dataset {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+impl ParquetFiles {
+    /// `dir/data/*.parquet` (the Hugging Face layout), else `dir/*.parquet`; sorted by name.
+    /// `split` keeps the files whose name starts with `<split>-` (or `<split>.`).
+    pub fn open(dir: &Path, split: Option<&str>) -> Result<Self> {
+        let data = dir.join("data");
+        let folder = if data.is_dir() {
+            data
+        } else {
+            dir.to_path_buf()
+        };
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&folder)
+            .map_err(|e| bad(&folder, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+            .filter(|p| {
+                let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+                split.is_none_or(|s| {
+                    name.starts_with(&format!("{s}-")) || name.starts_with(&format!("{s}."))
+                })
+            })
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(bad(
+                &folder,
+                format!(
+                    "no {}parquet files",
+                    split.map(|s| format!("{s}-*.")).unwrap_or_default()
+                ),
+            ));
+        }
+        let mut groups = Vec::new();
+        let mut rows = 0;
+        for (fi, f) in files.iter().enumerate() {
+            let file = File::open(f).map_err(|e| bad(f, e))?;
+            let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(f, e))?;
+            for (gi, g) in b.metadata().row_groups().iter().enumerate() {
+                let n = g.num_rows().max(0) as usize;
+                groups.push((fi, gi, n, rows));
+                rows += n;
+            }
+        }
+        Ok(Self {
+            files,
+            groups,
+            rows,
+        })
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn n_groups(&self) -> usize {
+        self.groups.len()
+    }
+
+    /// Row group of a global row and the row's offset in it.
+    pub fn locate(&self, row: usize) -> Option<(usize, usize)> {
+        let g = self.groups.partition_point(|g| g.3 + g.2 <= row);
+        let grp = self.groups.get(g)?;
+        (row >= grp.3).then_some((g, row - grp.3))
+    }
+
+    /// The named columns of one row group, as one batch. Missing columns are an error naming
+    /// the file, unless listed in `optional`.
+    pub fn read_group(&self, g: usize, columns: &[&str], optional: &[&str]) -> Result<RecordBatch> {
+        let (fi, gi, n, _) = self.groups[g];
+        let path = &self.files[fi];
+        let file = File::open(path).map_err(|e| bad(path, e))?;
+        let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(path, e))?;
+        let schema = b.schema().clone();
+        let mut roots = Vec::new();
+        for c in columns.iter().chain(optional) {
+            match schema.index_of(c) {
+                Ok(i) => roots.push(i),
+                Err(_) if optional.contains(c) => {}
+                Err(_) => {
+                    return Err(bad(
+                        path,
+                        format!(
+                            "no column {c:?} (columns: {})",
+                            schema
+                                .fields()
+                                .iter()
+                                .map(|f| f.name().as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ))
+                }
+            }
+        }
+        let mask = ProjectionMask::roots(b.parquet_schema(), roots);
+        let reader = b
+            .with_projection(mask)
+            .with_row_groups(vec![gi])
+            .with_batch_size(n.max(1))
+            .build()
+            .map_err(|e| bad(path, e))?;
+        let mut batches = Vec::new();
+        for batch in reader {
+            batches.push(batch.map_err(|e| bad(path, e))?);
+        }
+        match batches.len() {
+            0 => Ok(RecordBatch::new_empty(Arc::new(
+                schema.project(&[]).map_err(|e| bad(path, e))?,
+            ))),
+            1 => Ok(batches.remove(0)),
+            _ => {
+                let s = batches[0].schema();
+                arrow_select::concat::concat_batches(&s, &batches).map_err(|e| bad(path, e))
+            }
+        }
+    }
+
+    pub fn file_of_group(&self, g: usize) -> &Path {
+        &self.files[self.groups[g].0]
+    }
+}
+
+pub fn string_at(a: &dyn Array, i: usize) -> Option<String> {
+    if a.is_null(i) {
+        return None;
+    }
+    match a.data_type() {
+        DataType::Utf8 => Some(a.as_string::<i32>().value(i).to_string()),
+        DataType::LargeUtf8 => Some(a.as_string::<i64>().value(i).to_string()),
+        DataType::Utf8View => Some(a.as_string_view().value(i).to_string()),
+        _ => None,
+    }
+}
+
+/// The element array of a list cell.
+pub fn list_at(a: &dyn Array, i: usize) -> Option<ArrayRef> {
+    if a.is_null(i) {
+        return None;
+    }
+    match a.data_type() {
+        DataType::List(_) => Some(a.as_list::<i32>().value(i)),
+        DataType::LargeList(_) => Some(a.as_list::<i64>().value(i)),
+        DataType::FixedSizeList(_, _) => Some(a.as_fixed_size_list().value(i)),
+        _ => None,
+    }
+}
+
+pub fn strings(a: &dyn Array) -> Vec<String> {
+    (0..a.len()).filter_map(|i| string_at(a, i)).collect()
+}
+
+/// Every value of a numeric array as f64 (f32 values widened, as numpy does).
+pub fn numbers(a: &dyn Array) -> Option<Vec<f64>> {
+    Some(match a.data_type() {
+        DataType::Float64 => a.as_primitive::<Float64Type>().values().to_vec(),
+        DataType::Float32 => a
+            .as_primitive::<Float32Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        DataType::Int64 => a
+            .as_primitive::<Int64Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        DataType::Int32 => a
+            .as_primitive::<Int32Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        _ => return None,
+    })
+}
+
+/// The bytes of a binary cell or of an image struct's `bytes` field (HF `Image()` columns).
+pub fn bytes_at(a: &dyn Array, i: usize) -> Option<Vec<u8>> {
+    if a.is_null(i) {
+        return None;
+    }
+    match a.data_type() {
+        DataType::Binary => Some(a.as_binary::<i32>().value(i).to_vec()),
+        DataType::LargeBinary => Some(a.as_binary::<i64>().value(i).to_vec()),
+        DataType::BinaryView => Some(a.as_binary_view().value(i).to_vec()),
+        DataType::Struct(_) => bytes_at(a.as_struct().column_by_name("bytes")?.as_ref(), i),
+        _ => None,
+    }
+}
+
+/// The last row group read (random access hits the same group often enough, and one batch of
+/// memory bounds it).
+#[derive(Debug, Default)]
+pub struct GroupCache(std::sync::Mutex<Option<(usize, Arc<RecordBatch>)>>);
+
+impl GroupCache {
+    /// Group `g` from the cache, else read by `read` and kept.
+    pub fn get_or_read(
+        &self,
+        g: usize,
+        read: impl FnOnce() -> Result<RecordBatch>,
+    ) -> Result<Arc<RecordBatch>> {
+        if let Ok(c) = self.0.lock() {
+            if let Some((_, b)) = c.as_ref().filter(|(cg, _)| *cg == g) {
+                return Ok(b.clone());
+            }
+        }
+        let b = Arc::new(read()?);
+        if let Ok(mut c) = self.0.lock() {
+            *c = Some((g, b.clone()));
+        }
+        Ok(b)
+    }
+}
+
+/// Where a row's image is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RowImage {
+    /// Encoded image bytes stored in the row (HF `Image()` or binary column).
+    Bytes(Vec<u8>),
+    /// A URL (fetched by `graspmolmo-train fetch-images`), with its sha256 when the set gives one.
+    Url { url: String, sha256: Option<String> },
+}
+
+/// A question/answer parquet set with configurable column names (the academic VQA sets):
+/// `image` holds the image bytes or its URL.
+#[derive(Debug)]
+pub struct QaSet {
+    files: ParquetFiles,
+    pub question: String,
+    pub answer: String,
+    pub image: String,
+    pub sha256: String,
+    cache: GroupCache,
+}
+
+/// One question/answer row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QaRow {
+    pub question: String,
+    /// A string answer, or the first of a list of answers.
+    pub answer: String,
+    pub image: RowImage,
+}
+
+impl QaSet {
+    pub fn open(
+        dir: &Path,
+        split: Option<&str>,
+        question: &str,
+        answer: &str,
+        image: &str,
+    ) -> Result<Self> {
+        Ok(Self {
+            files: ParquetFiles::open(dir, split)?,
+            question: question.into(),
+            answer: answer.into(),
+            image: image.into(),
+            sha256: "image_sha256".into(),
+            cache: GroupCache::default(),
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.files.rows()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn files(&self) -> &ParquetFiles {
+        &self.files
+    }
+
+    pub fn row(&self, index: usize) -> Result<QaRow> {
+        let (g, i) = self.files.locate(index).ok_or_else(|| {
+            bad(
+                &self.files.files[0],
+                format!("row {index} of {}", self.len()),
+            )
+        })?;
+        let cols = [
+            self.question.as_str(),
+            self.answer.as_str(),
+            self.image.as_str(),
+        ];
+        let b = self.cache.get_or_read(g, || {
+            self.files.read_group(g, &cols, &[self.sha256.as_str()])
+        })?;
+        let path = self.files.file_of_group(g).to_path_buf();
+        let err = |what: &str| bad(&path, format!("row {index}: {what}"));
+        let get = |name: &str| b.column_by_name(name).cloned();
+        let q = get(&self.question)
+            .and_then(|c| string_at(c.as_ref(), i))
+            .ok_or_else(|| err(&format!("{} is not a string", self.question)))?;
+        let a_col = get(&self.answer).ok_or_else(|| err(&format!("no {}", self.answer)))?;
+        let answer = string_at(a_col.as_ref(), i)
+            .or_else(|| {
+                list_at(a_col.as_ref(), i).and_then(|l| strings(l.as_ref()).into_iter().next())
+            })
+            .ok_or_else(|| {
+                err(&format!(
+                    "{} is not a string or a list of strings",
+                    self.answer
+                ))
+            })?;
+        let img = get(&self.image).ok_or_else(|| err(&format!("no {}", self.image)))?;
+        let image = match bytes_at(img.as_ref(), i) {
+            Some(bytes) => RowImage::Bytes(bytes),
+            None => RowImage::Url {
+                url: string_at(img.as_ref(), i).ok_or_else(|| {
+                    err(&format!(
+                        "{} holds neither image bytes nor a URL",
+                        self.image
+                    ))
+                })?,
+                sha256: get(&self.sha256).and_then(|c| string_at(c.as_ref(), i)),
+            },
+        };
+        Ok(QaRow {
+            question: q,
+            answer,
+            image,
+        })
+    }
+}

@@ -1,0 +1,255 @@
+//! Weight-only quantization of the decoder: the four projections of every block and the LM head
+//! as candle `QMatMul`s over GGUF block formats (Q8_0, Q4_K, Q4_0), quantized while loading or
+//! read back from a GGUF file. The vision tower, embeddings and norms stay dense: the tower is
+//! compute-bound, and decode, which reads every decoder weight per token, is where bytes count.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+/// A weight-only quantization of the decoder's matrices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quantization {
+    /// 8-bit blocks of 32 values with one f16 scale (GGUF Q8_0), 8.5 bits per weight.
+    Q8,
+    /// 4-bit super-blocks of 256 values (GGUF Q4_K, 4.5 bits per weight) where a row allows,
+    /// else 4-bit blocks of 32 (Q4_0); the LM head stays at Q8_0, as in llama.cpp's Q4_K_M.
+    Q4,
+}
+
+impl Quantization {
+    pub fn name(self) -> &'static str {
+        match self {
+            Quantization::Q8 => "q8",
+            Quantization::Q4 => "q4",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "q8" => Some(Self::Q8),
+            "q4" => Some(Self::Q4),
+            _ => None,
+        }
+    }
+
+    /// The block format of a matrix whose rows hold `k` values (`head`: the LM head); `None`
+    /// where `k` is not a multiple of 32, and the matrix stays dense.
+    pub fn block_type(self, k: usize, head: bool) -> Option<GgmlDType> {
+        let fits = |t: GgmlDType| k.is_multiple_of(t.block_size());
+        let choice = match self {
+            Quantization::Q8 => GgmlDType::Q8_0,
+            Quantization::Q4 if head => GgmlDType::Q8_0,
+            Quantization::Q4 if fits(GgmlDType::Q4K) => GgmlDType::Q4K,
+            Quantization::Q4 => GgmlDType::Q4_0,
+        };
+        fits(choice).then_some(choice)
+    }
+}
+
+impl std::fmt::Display for Quantization {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a model's weights are held: the float dtype of every dense tensor, and optionally a
+/// weight-only quantization of the decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WeightFormat {
+    pub dtype: DType,
+    pub quantization: Option<Quantization>,
+}
+
+impl From<DType> for WeightFormat {
+    fn from(dtype: DType) -> Self {
+        Self {
+            dtype,
+            quantization: None,
+        }
+    }
+}
+
+impl WeightFormat {
+    /// `f32`, `bf16`, `f16`, or `q8`/`q4` (quantized decoder, the rest in f32).
+    pub fn name(&self) -> String {
+        match self.quantization {
+            Some(q) => q.name().to_string(),
+            None => format!("{:?}", self.dtype).to_lowercase(),
+        }
+    }
+}
+
+/// Where the decoder's matrices come from when a model is built.
+#[derive(Debug, Clone, Default)]
+pub enum DecoderWeights {
+    /// Dense, from the var builder, in its dtype.
+    #[default]
+    Dense,
+    /// From the var builder, quantized as they load (one dense matrix in memory at a time).
+    Quantize(Quantization),
+    /// Already quantized as `quantization` (a GGUF file), by full tensor name; a matrix
+    /// missing here is dense and comes from the var builder.
+    Stored {
+        tensors: Arc<HashMap<String, Arc<QTensor>>>,
+        quantization: Option<Quantization>,
+    },
+}
+
+impl DecoderWeights {
+    /// The quantization a model built from these weights holds.
+    pub fn quantization(&self) -> Option<Quantization> {
+        match self {
+            DecoderWeights::Dense => None,
+            DecoderWeights::Quantize(q) => Some(*q),
+            DecoderWeights::Stored { quantization, .. } => *quantization,
+        }
+    }
+}
+
+/// `x W^T (+ b)` with a dense or a block-quantized `W` (kept with its full tensor name).
+#[derive(Debug, Clone)]
+pub(crate) enum Proj {
+    Dense(Linear),
+    Quantized {
+        name: String,
+        w: Arc<QTensor>,
+        mm: QMatMul,
+        bias: Option<Tensor>,
+    },
+}
+
+impl Proj {
+    /// The projection `in_dim -> out_dim` under `vb` (`weight`, and `bias` when `bias`).
+    pub(crate) fn new(
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        vb: VarBuilder,
+        source: &DecoderWeights,
+        head: bool,
+    ) -> candle_core::Result<Self> {
+        let b = || -> candle_core::Result<Option<Tensor>> {
+            bias.then(|| vb.get(out_dim, "bias")).transpose()
+        };
+        let name = format!("{}.weight", vb.prefix());
+        let quantized = match source {
+            DecoderWeights::Dense => None,
+            DecoderWeights::Quantize(q) => match q.block_type(in_dim, head) {
+                Some(t) => {
+                    let w = vb.get((out_dim, in_dim), "weight")?.to_dtype(DType::F32)?;
+                    Some(Arc::new(QTensor::quantize(&w, t)?))
+                }
+                None => None,
+            },
+            DecoderWeights::Stored { tensors, .. } => tensors.get(&name).cloned(),
+        };
+        Ok(match quantized {
+            Some(w) => Proj::Quantized {
+                name,
+                mm: QMatMul::from_arc(w.clone())?,
+                w,
+                bias: b()?,
+            },
+            None => Proj::Dense(Linear::new(vb.get((out_dim, in_dim), "weight")?, b()?)),
+        })
+    }
+
+    /// The quantized matrix and its full tensor name, if this projection is quantized.
+    pub(crate) fn qtensor(&self) -> Option<(&str, &Arc<QTensor>)> {
+        match self {
+            Proj::Quantized { name, w, .. } => Some((name, w)),
+            Proj::Dense(_) => None,
+        }
+    }
+}
+
+impl Module for Proj {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Proj::Dense(l) => l.forward(x),
+            Proj::Quantized { mm, bias, .. } => {
+                let y = mm.forward(&x.contiguous()?)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b),
+                    None => Ok(y),
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn block_formats_follow_the_row_length() {
+        use Quantization::{Q4, Q8};
+        for (q, k, head, want) in [
+            (Q8, 64, false, Some(GgmlDType::Q8_0)),
+            (Q4, 512, false, Some(GgmlDType::Q4K)),
+            (Q4, 96, false, Some(GgmlDType::Q4_0)),
+            (Q4, 512, true, Some(GgmlDType::Q8_0)),
+            (Q8, 24, false, None),
+        ] {
+            assert_eq!(q.block_type(k, head), want, "{q} rows of {k}, head {head}");
+        }
+    }
+
+    /// A quantized projection against the dense one on random weights: the relative error of
+    /// the output is what the block format's precision allows.
+    #[test]
+    fn quantized_projections_stay_close_to_dense() {
+        let dev = Device::Cpu;
+        let (k, n) = (512, 96);
+        // Seeded pseudo-random values in [-1, 1) (xorshift), so the test sees the same numbers
+        // every run.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut values = |len: usize, scale: f32| -> Vec<f32> {
+            (0..len)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    scale * ((state >> 40) as f32 / (1u64 << 23) as f32 - 1.0)
+                })
+                .collect()
+        };
+        let w = Tensor::from_vec(values(n * k, 0.02), (n, k), &dev).unwrap();
+        let b = Tensor::from_vec(values(n, 0.02), n, &dev).unwrap();
+        let x = Tensor::from_vec(values(5 * k, 1.0), (1, 5, k), &dev).unwrap();
+        let mut ts = HashMap::new();
+        ts.insert("p.weight".to_string(), w);
+        ts.insert("p.bias".to_string(), b);
+        let vb = VarBuilder::from_tensors(ts, DType::F32, &dev);
+        let dense = Proj::new(k, n, true, vb.pp("p"), &DecoderWeights::Dense, false).unwrap();
+        let want = dense.forward(&x).unwrap();
+        let max_abs = |t: &Tensor| {
+            t.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let scale = max_abs(&want);
+        // Q8_0 also rounds the activations to 8-bit blocks in the product.
+        for (q, tol) in [(Quantization::Q8, 0.02f32), (Quantization::Q4, 0.1)] {
+            let p = Proj::new(k, n, true, vb.pp("p"), &DecoderWeights::Quantize(q), false).unwrap();
+            assert!(p.qtensor().is_some(), "{q} was not quantized");
+            let got = p.forward(&x).unwrap();
+            let err = max_abs(&(&got - &want).unwrap());
+            assert!(err / scale < tol, "{q}: max error {err} of {scale}");
+            assert!(
+                err > 0.0,
+                "{q}: identical to dense, so nothing was quantized"
+            );
+        }
+    }
+}

@@ -1,0 +1,153 @@
+//! The tiny random Molmo (`molmo-tiny/`) held in bf16 or f16 and with a q8/q4 decoder, against the
+//! reference's f32 outputs: logits at the stored positions within the documented tolerance
+//! (a fraction of the largest logit), the teacher-forced argmax wherever the reference's top-2
+//! margin is wider than twice that, and for bf16/f16 the reference's greedy tokens exactly.
+//!
+//! Tolerances (measured worst in brackets): bf16 1% (0.7%); f16 1% (passes); q8 2% (1.0%);
+//! q4 10% (5.4%). The fixture is 24 wide, so q8/q4 quantize only its 64-wide `ff_out` matrices
+//! (rows must be a multiple of 32) and keep the rest in f32. A random model's logits have
+//! near-ties everywhere: quantized greedy decoding may take another token where the reference's
+//! margin is below the quantization error, so only bf16 and f16 must reproduce the whole greedy
+//! sequence (the trained pointer fixture's answer is checked in every format in
+//! `infer/tests/predict.rs`).
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use graspmolmo_model::{GenerationConfig, Molmo, Quantization, WeightFormat};
+use graspmolmo_tests::{
+    f32s, fixture, i64s, load_safetensors as load, tiny_image_prompt, u32s, TinyImagePrompt,
+};
+
+/// The formats under test and their logit tolerance (fraction of the largest |logit|).
+fn formats() -> [(WeightFormat, f32); 4] {
+    let q = |q| WeightFormat {
+        dtype: DType::F32,
+        quantization: Some(q),
+    };
+    [
+        (DType::BF16.into(), 0.01),
+        (DType::F16.into(), 0.01),
+        (q(Quantization::Q8), 0.02),
+        (q(Quantization::Q4), 0.10),
+    ]
+}
+
+fn check_logits(
+    model: &Molmo,
+    hidden: &Tensor,
+    refs: &HashMap<String, Tensor>,
+    tol: f32,
+    what: &str,
+) {
+    let positions = i64s(&refs["logits_positions"]);
+    let expected = &refs["logits_at_positions"];
+    for (k, &p) in positions.iter().enumerate() {
+        let ours = f32s(
+            &model
+                .logits(&hidden.i((.., p as usize..p as usize + 1)).unwrap())
+                .unwrap(),
+        );
+        let want = f32s(&expected.i(k).unwrap());
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = ours
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= tol * scale,
+            "{what}: logits at {p} differ by up to {worst} (largest logit {scale}, tolerance {tol})"
+        );
+    }
+}
+
+/// At every position where the reference's top-1 logit leads its runner-up by more than twice
+/// the tolerance, our argmax is the reference's (teacher forced: our logits of its prompt).
+/// Returns how many positions were that clear.
+fn check_clear_argmax(
+    model: &Molmo,
+    hidden: &Tensor,
+    refs: &HashMap<String, Tensor>,
+    tol: f32,
+    what: &str,
+) -> usize {
+    let top_v = refs["logits_top10_values"].to_vec2::<f32>().unwrap();
+    let top_i = refs["logits_top10_ids"]
+        .to_dtype(DType::I64)
+        .unwrap()
+        .to_vec2::<i64>()
+        .unwrap();
+    let logits = model.logits(hidden).unwrap().squeeze(0).unwrap();
+    let rows = logits.to_vec2::<f32>().unwrap();
+    let mut checked = 0;
+    for (p, row) in rows.iter().enumerate() {
+        let scale = top_v[p][0].abs().max(top_v[p][9].abs());
+        if top_v[p][0] - top_v[p][1] > 2.0 * tol * scale {
+            checked += 1;
+            assert_eq!(
+                graspmolmo_model::generation::argmax(row),
+                top_i[p][0] as u32,
+                "{what}: argmax at position {p}"
+            );
+        }
+    }
+    checked
+}
+
+#[test]
+fn text_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
+    // The reference's prompt ids (equal to outputs.json's, see molmo_parity.rs).
+    let refs = load("molmo-tiny/text_prompt_outputs.safetensors");
+    let ids = u32s(&refs["input_ids"]);
+    let want = u32s(&refs["greedy_new_tokens"]);
+    for (format, tol) in formats() {
+        let what = format!("text prompt, {}", format.name());
+        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
+        assert_eq!(model.weight_format(), format);
+        let x = model.embed(std::slice::from_ref(&ids)).unwrap();
+        let (hidden, _) = model
+            .decode_hidden(x, &mut model.new_cache(), false)
+            .unwrap();
+        check_logits(&model, &hidden, &refs, tol, &what);
+        let _clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
+        if format.quantization.is_none() {
+            let cfg = GenerationConfig {
+                max_new_tokens: want.len(),
+                stop_tokens: vec![],
+                ..Default::default()
+            };
+            let tokens = model.generate(&ids, None, &cfg).unwrap().tokens;
+            assert_eq!(tokens, want, "{what}");
+        }
+    }
+}
+
+#[test]
+fn image_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
+    let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
+    let want = u32s(&refs["greedy_new_tokens"]);
+    for (format, tol) in formats() {
+        let what = format!("image prompt, {}", format.name());
+        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
+        let encoded = model.encode_image(&image).unwrap();
+        let x = model
+            .inject(&model.embed(std::slice::from_ref(&ids)).unwrap(), &encoded)
+            .unwrap();
+        let (hidden, _) = model
+            .decode_hidden(x, &mut model.new_cache(), false)
+            .unwrap();
+        check_logits(&model, &hidden, &refs, tol, &what);
+        let clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
+        assert!(clear > 0, "{what}: no position with a clear margin");
+        if format.quantization.is_none() {
+            let cfg = GenerationConfig {
+                max_new_tokens: want.len(),
+                stop_tokens: vec![],
+                ..Default::default()
+            };
+            let gen = model.generate(&ids, Some(&encoded), &cfg).unwrap();
+            assert_eq!(gen.tokens, want, "{what}");
+        }
+    }
+}
