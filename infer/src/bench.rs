@@ -230,39 +230,50 @@ pub fn synthetic_scene(
     (cloud, intr, grasps)
 }
 
-/// Writes a model folder with seeded synthetic weights for `cfg_json` (config.json,
-/// model.safetensors) plus the tokenizer and preprocessor files of `tokenizer_dir`, so that
-/// `predict` and `demo` can be timed on a model of any size.
+/// A model folder with seeded synthetic weights for `cfg_json` in `dtype`: config, tokenizer and
+/// preprocessor files, and one `model.safetensors` written one tensor at a time (a 7B model
+/// never needs its weights in memory), atomically.
 pub fn write_synthetic_model(
     cfg_json: &str,
     tokenizer_dir: &std::path::Path,
     out: &std::path::Path,
+    dtype: DType,
 ) -> Result<()> {
-    use candle_nn::var_builder::SimpleBackend;
     let cfg = Config::from_json(cfg_json)?;
+    let st_dtype = match dtype {
+        DType::F32 => safetensors::Dtype::F32,
+        DType::BF16 => safetensors::Dtype::BF16,
+        DType::F16 => safetensors::Dtype::F16,
+        other => {
+            return Err(crate::InferError::Argument {
+                what: "dtype",
+                why: format!("synthetic weights are written in f32, bf16 or f16, not {other:?}"),
+            })
+        }
+    };
     std::fs::create_dir_all(out).map_err(|e| crate::InferError::Argument {
         what: "out",
         why: format!("cannot create {}: {e}", out.display()),
     })?;
-    let specs = graspmolmo_model::loading::expected_tensors(&cfg)?;
     let backend = SyntheticBackend::new(7, 0.02);
-    let mut tensors = std::collections::HashMap::new();
-    for s in specs {
-        let t = backend.get(
-            s.shape.clone().into(),
-            &s.name,
-            candle_nn::Init::Const(0.0),
-            DType::F32,
-            &Device::Cpu,
-        )?;
-        tensors.insert(s.name, t);
-    }
-    let tmp = out.join("model.safetensors.tmp");
-    candle_core::safetensors::save(&tensors, &tmp)?;
-    std::fs::rename(&tmp, out.join("model.safetensors")).map_err(|e| {
+    let tensors: Vec<_> = graspmolmo_model::loading::expected_tensors(&cfg)?
+        .into_iter()
+        .map(|spec| {
+            let view = SyntheticTensor {
+                backend: &backend,
+                name: spec.name.clone(),
+                shape: spec.shape,
+                dtype,
+                st_dtype,
+            };
+            (spec.name, view)
+        })
+        .collect();
+    let path = out.join("model.safetensors");
+    safetensors::serialize_to_file(tensors, None, &path).map_err(|e| {
         crate::InferError::Argument {
             what: "out",
-            why: format!("cannot write model.safetensors: {e}"),
+            why: format!("cannot write {}: {e}", path.display()),
         }
     })?;
     graspmolmo_weights::fsutil::write_atomic(&out.join("config.json"), cfg_json.as_bytes())?;
@@ -276,6 +287,45 @@ pub fn write_synthetic_model(
         }
     }
     Ok(())
+}
+
+/// One synthetic tensor, made only when the safetensors writer asks for its bytes.
+struct SyntheticTensor<'a> {
+    backend: &'a SyntheticBackend,
+    name: String,
+    shape: Vec<usize>,
+    dtype: DType,
+    st_dtype: safetensors::Dtype,
+}
+
+impl safetensors::View for SyntheticTensor<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.st_dtype
+    }
+
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        let n = self.shape.iter().product();
+        let values = self.backend.values(&self.name, n);
+        // The same rounding as candle's `to_dtype` (round to nearest even).
+        std::borrow::Cow::Owned(match self.dtype {
+            DType::BF16 => to_bytes(&values, |v| half::bf16::from_f32(v).to_le_bytes()),
+            DType::F16 => to_bytes(&values, |v| half::f16::from_f32(v).to_le_bytes()),
+            _ => to_bytes(&values, f32::to_le_bytes),
+        })
+    }
+
+    fn data_len(&self) -> usize {
+        self.shape.iter().product::<usize>() * self.dtype.size_in_bytes()
+    }
+}
+
+/// Little-endian bytes of `values` in a storage format.
+fn to_bytes<const N: usize>(values: &[f32], le: impl Fn(f32) -> [u8; N]) -> Vec<u8> {
+    values.iter().flat_map(|&v| le(v)).collect()
 }
 
 /// The sample scene's camera-frame cloud cut to `points` random points (seeded), and its

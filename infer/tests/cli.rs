@@ -362,3 +362,66 @@ fn an_8bit_depth_png_is_refused_unless_asked_for() {
     let z = v["ranking"][0]["grasp_point"][2].as_f64().unwrap();
     assert!((z - 0.129).abs() < 1e-6, "depth read as {z} m");
 }
+
+/// `bench write-model` streams a synthetic model: every tensor the config asks for, in the
+/// requested dtype, with the synthetic backend's values, and the folder loads as a model.
+#[test]
+fn write_model_streams_every_tensor_in_the_requested_dtype() {
+    use candle_nn::var_builder::SimpleBackend;
+    let tiny = fixture("molmo-tiny");
+    let cfg = graspmolmo_model::Config::from_file(tiny.join("config.json")).unwrap();
+    for (arg, dtype) in [("bf16", DType::BF16), ("f32", DType::F32)] {
+        let out = tempfile::tempdir().unwrap();
+        let st = bin()
+            .args(["bench", "write-model", "--tokenizer"])
+            .arg(&tiny)
+            .arg("--config")
+            .arg(tiny.join("config.json"))
+            .args(["--dtype", arg, "--out"])
+            .arg(out.path())
+            .status()
+            .unwrap();
+        assert!(st.success(), "write-model --dtype {arg}");
+        let file = out.path().join("model.safetensors");
+        let stored = candle_core::safetensors::load(&file, &Device::Cpu).unwrap();
+        let expected = graspmolmo_model::loading::expected_tensors(&cfg).unwrap();
+        assert_eq!(stored.len(), expected.len(), "tensor count ({arg})");
+        let backend = graspmolmo_weights::SyntheticBackend::new(7, 0.02);
+        for spec in &expected {
+            let got = &stored[&spec.name];
+            assert_eq!(got.dims(), spec.shape.as_slice(), "{}", spec.name);
+            assert_eq!(got.dtype(), dtype, "{}", spec.name);
+            let want = backend
+                .get(
+                    spec.shape.clone().into(),
+                    &spec.name,
+                    candle_nn::Init::Const(0.0),
+                    dtype,
+                    &Device::Cpu,
+                )
+                .unwrap();
+            let diff = (got.to_dtype(DType::F32).unwrap() - want.to_dtype(DType::F32).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert_eq!(diff, 0.0, "{} differs from the synthetic values", spec.name);
+        }
+        graspmolmo_model::Molmo::from_dir(out.path(), DType::F32, &Device::Cpu)
+            .expect("the written folder loads");
+    }
+    let out = tempfile::tempdir().unwrap();
+    let refused = bin()
+        .args(["bench", "write-model", "--tokenizer"])
+        .arg(&tiny)
+        .args(["--dtype", "q8", "--out"])
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("graspmolmo quantize"), "{err}");
+}

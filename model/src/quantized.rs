@@ -111,6 +111,10 @@ impl DecoderWeights {
     }
 }
 
+/// From this many input rows on, a quantized projection on the CPU dequantizes its matrix for
+/// the product (one matrix at a time) instead of taking a block dot product per row.
+pub const DEQUANTIZE_ROWS: usize = 32;
+
 /// `x W^T (+ b)` with a dense or a block-quantized `W` (kept with its full tensor name).
 #[derive(Debug, Clone)]
 pub(crate) enum Proj {
@@ -172,7 +176,14 @@ impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
             Proj::Dense(l) => l.forward(x),
-            Proj::Quantized { mm, bias, .. } => {
+            Proj::Quantized { w, mm, bias, .. } => {
+                let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
+                if rows >= DEQUANTIZE_ROWS && x.device().is_cpu() {
+                    // Many rows (a prefill): one dense matrix for this product and the f32
+                    // GEMM beat a block dot product per row, as llama.cpp does for batches.
+                    let w = w.dequantize(x.device())?.to_dtype(x.dtype())?;
+                    return Linear::new(w, bias.clone()).forward(x);
+                }
                 let y = mm.forward(&x.contiguous()?)?;
                 match bias {
                     Some(b) => y.broadcast_add(b),
@@ -249,6 +260,26 @@ mod tests {
             assert!(
                 err > 0.0,
                 "{q}: identical to dense, so nothing was quantized"
+            );
+            // A prefill-sized input takes the dequantized path: the same weights, activations
+            // unrounded, so at least as close to dense, and its first rows agree with the
+            // block product's.
+            let rows = DEQUANTIZE_ROWS + 3;
+            let xs = Tensor::from_vec(values(rows * k, 1.0), (1, rows, k), &dev).unwrap();
+            let want_many = dense.forward(&xs).unwrap();
+            let got_many = p.forward(&xs).unwrap();
+            let err_many = max_abs(&(&got_many - &want_many).unwrap());
+            let scale_many = max_abs(&want_many);
+            assert!(
+                err_many / scale_many < tol,
+                "{q}, {rows} rows: max error {err_many} of {scale_many}"
+            );
+            let head = xs.narrow(1, 0, 5).unwrap();
+            let by_rows = p.forward(&head).unwrap();
+            let err_paths = max_abs(&(&by_rows - &got_many.narrow(1, 0, 5).unwrap()).unwrap());
+            assert!(
+                err_paths / scale_many < tol,
+                "{q}: block and dequantized products differ by {err_paths}"
             );
         }
     }

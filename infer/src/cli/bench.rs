@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use graspmolmo_data::Processor;
 use graspmolmo_infer::{bench, InferError};
-use graspmolmo_model::Config;
+use graspmolmo_model::{Config, WeightFormat};
 
 use super::{open_image, DtypeArg};
 
@@ -108,6 +108,10 @@ pub enum BenchCommand {
         /// A config.json to use instead of the built-in mid-size one.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Storage dtype of the weights (f32, bf16 or f16; quantize the folder afterwards for
+        /// q8/q4). The file is written one tensor at a time, so a 7B model fits in memory.
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
         #[arg(long)]
         out: PathBuf,
     },
@@ -204,8 +208,9 @@ impl BenchCommand {
             BenchCommand::WriteModel {
                 tokenizer,
                 config,
+                dtype,
                 out,
-            } => write_model(&tokenizer, config.as_deref(), &out),
+            } => write_model(&tokenizer, config.as_deref(), dtype, &out),
             BenchCommand::Data {
                 scenes,
                 views,
@@ -313,14 +318,27 @@ fn bench_model(
 }
 
 /// `bench write-model`.
-fn write_model(tokenizer: &Path, config: Option<&Path>, out: &Path) -> anyhow::Result<u8> {
+fn write_model(
+    tokenizer: &Path,
+    config: Option<&Path>,
+    dtype: DtypeArg,
+    out: &Path,
+) -> anyhow::Result<u8> {
+    let format = WeightFormat::from(dtype);
+    if let Some(q) = format.quantization {
+        return Err(InferError::Argument {
+            what: "dtype",
+            why: format!("write the weights as f32 or bf16, then `graspmolmo quantize --to {q}`"),
+        }
+        .into());
+    }
     let cfg = match config {
         Some(p) => {
             std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
         }
         None => bench::MID_CONFIG.to_string(),
     };
-    bench::write_synthetic_model(&cfg, tokenizer, out)?;
+    bench::write_synthetic_model(&cfg, tokenizer, out, format.dtype)?;
     eprintln!("wrote a synthetic model to {}", out.display());
     Ok(0)
 }
