@@ -276,6 +276,12 @@ pub fn write_synthetic_model(
             why: format!("cannot write {}: {e}", path.display()),
         }
     })?;
+    // The writer's temp file is private (0600); a model folder is shared like any other file.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644));
+    }
     graspmolmo_weights::fsutil::write_atomic(&out.join("config.json"), cfg_json.as_bytes())?;
     for f in ["tokenizer.json", "preprocessor_config.json"] {
         let src = tokenizer_dir.join(f);
