@@ -379,6 +379,35 @@ fn decode_candidates(
 }
 
 impl PredictRequest {
+    /// A request for `tasks` on one frame (PNG/JPEG `rgb`, 16-bit millimetre PNG `depth`, the
+    /// intrinsics JSON) with shared camera-frame candidates (a `.npy` of 4x4 grasps); every
+    /// other field at its default.
+    pub fn with_candidates(
+        rgb: Vec<u8>,
+        depth: Vec<u8>,
+        intrinsics: serde_json::Value,
+        tasks: Vec<String>,
+        grasps: Vec<u8>,
+    ) -> Self {
+        PredictRequest {
+            rgb: Base64(rgb),
+            depth: Base64(depth),
+            depth_scale: default_depth_scale(),
+            depth_8bit: false,
+            intrinsics,
+            tasks,
+            candidates: Some(CandidateFiles::Shared(Base64(grasps))),
+            candidates_frame: Default::default(),
+            candidates_convention: Default::default(),
+            camera_pose: None,
+            propose: false,
+            proposer: Default::default(),
+            template: None,
+            max_new_tokens: None,
+            max_fallback_distance: None,
+        }
+    }
+
     pub fn decode(&self) -> Result<DecodedPredict, FieldError> {
         if self.tasks.is_empty() {
             return Err(field_error("tasks", "give at least one task"));

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use graspmolmo_infer::api::{Base64, CandidateFiles, PredictRequest};
+use graspmolmo_infer::api::{Base64, PredictRequest};
 use graspmolmo_infer::client::{Client, ClientError};
 use graspmolmo_tests::{fixture, sample_scene as scene};
 use serde_json::Value;
@@ -137,23 +137,13 @@ fn read(name: &str) -> Vec<u8> {
 
 /// The sample scene with its stored grasps, as a request.
 fn request(tasks: &[&str]) -> PredictRequest {
-    PredictRequest {
-        rgb: Base64(read("rgb.png")),
-        depth: Base64(read("depth.png")),
-        depth_scale: 0.001,
-        depth_8bit: false,
-        intrinsics: serde_json::from_slice(&read("intrinsics.json")).unwrap(),
-        tasks: tasks.iter().map(|t| t.to_string()).collect(),
-        candidates: Some(CandidateFiles::Shared(Base64(read("grasps.npy")))),
-        candidates_frame: Default::default(),
-        candidates_convention: Default::default(),
-        camera_pose: None,
-        propose: false,
-        proposer: Default::default(),
-        template: None,
-        max_new_tokens: None,
-        max_fallback_distance: None,
-    }
+    PredictRequest::with_candidates(
+        read("rgb.png"),
+        read("depth.png"),
+        serde_json::from_slice(&read("intrinsics.json")).unwrap(),
+        tasks.iter().map(|t| t.to_string()).collect(),
+        read("grasps.npy"),
+    )
 }
 
 fn scene_args(c: &mut Command, tasks: &[&str]) {

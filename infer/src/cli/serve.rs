@@ -193,25 +193,14 @@ impl ServeCmd {
 
 /// The sample scene with its stored grasps as a predict request.
 fn sample_request(task: &str) -> anyhow::Result<graspmolmo_infer::api::PredictRequest> {
-    use graspmolmo_infer::api::{Base64, CandidateFiles, PredictRequest};
     let [rgb, depth, intrinsics, grasps, _] = super::predict::SAMPLE_SCENE;
-    Ok(PredictRequest {
-        rgb: Base64(rgb.to_vec()),
-        depth: Base64(depth.to_vec()),
-        depth_scale: 0.001,
-        depth_8bit: false,
-        intrinsics: serde_json::from_slice(intrinsics)?,
-        tasks: vec![task.to_string()],
-        candidates: Some(CandidateFiles::Shared(Base64(grasps.to_vec()))),
-        candidates_frame: Default::default(),
-        candidates_convention: Default::default(),
-        camera_pose: None,
-        propose: false,
-        proposer: Default::default(),
-        template: None,
-        max_new_tokens: None,
-        max_fallback_distance: None,
-    })
+    Ok(graspmolmo_infer::api::PredictRequest::with_candidates(
+        rgb.to_vec(),
+        depth.to_vec(),
+        serde_json::from_slice(intrinsics)?,
+        vec![task.to_string()],
+        grasps.to_vec(),
+    ))
 }
 
 /// `graspmolmo bench serve`.
