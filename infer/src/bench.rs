@@ -72,6 +72,8 @@ pub struct ModelBench {
     pub decode_tokens_per_s: Vec<f64>,
     pub load_s: f64,
     pub peak_rss_bytes: Option<u64>,
+    /// The kernels bf16 products took (`candle` or `onednn`).
+    pub bf16_kernels: graspmolmo_model::Bf16Kernels,
 }
 
 /// Preprocessing, vision encoding, prefill (decoder over the prompt with the image features
@@ -96,6 +98,7 @@ pub fn bench_model(
         decode_tokens_per_s: vec![],
         load_s,
         peak_rss_bytes: None,
+        bf16_kernels: graspmolmo_model::bf16_kernels(),
     };
     for run in 0..runs {
         let start = Instant::now();

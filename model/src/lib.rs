@@ -5,17 +5,23 @@
 //! No file formats or CLI here: weights come through a candle `VarBuilder` (see `graspmolmo-weights`).
 
 mod alloc;
+mod bf16_ops;
 pub mod contact_graspnet;
+mod dense;
 pub mod error;
 pub mod generation;
 pub mod loading;
 pub mod molmo;
+#[cfg(feature = "onednn")]
+pub mod onednn;
 mod ops;
 pub mod point_ops;
 pub mod quantized;
+mod simd;
 
 pub use alloc::{collect_freed_memory, keep_freed_memory, purge_freed_memory_after};
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
+pub use dense::{bf16_kernels, Bf16Kernels};
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};

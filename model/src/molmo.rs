@@ -6,7 +6,10 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{DType, Device, IndexOp, Module, Tensor, D};
-use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::bf16_ops;
+use crate::dense::{dense, dense_no_bias, Dense};
 use serde::Deserialize;
 
 use crate::ops::{differentiable, quick_gelu, softmax_last};
@@ -347,10 +350,10 @@ fn repeat_kv(x: Tensor, n: usize) -> candle_core::Result<Tensor> {
 /// softmax run in f32 as the reference does (`float32_attention`).
 #[derive(Debug, Clone)]
 struct VitAttention {
-    wq: Linear,
-    wk: Linear,
-    wv: Linear,
-    wo: Linear,
+    wq: Dense,
+    wk: Dense,
+    wv: Dense,
+    wo: Dense,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -366,10 +369,10 @@ impl VitAttention {
         vb: VarBuilder,
     ) -> candle_core::Result<Self> {
         Ok(Self {
-            wq: linear(in_dim, heads * head_dim, vb.pp("wq"))?,
-            wk: linear(in_dim, kv_heads * head_dim, vb.pp("wk"))?,
-            wv: linear(in_dim, kv_heads * head_dim, vb.pp("wv"))?,
-            wo: linear(heads * head_dim, out_dim, vb.pp("wo"))?,
+            wq: dense(in_dim, heads * head_dim, vb.pp("wq"))?,
+            wk: dense(in_dim, kv_heads * head_dim, vb.pp("wk"))?,
+            wv: dense(in_dim, kv_heads * head_dim, vb.pp("wv"))?,
+            wo: dense(heads * head_dim, out_dim, vb.pp("wo"))?,
             heads,
             kv_heads,
             head_dim,
@@ -384,7 +387,6 @@ impl VitAttention {
         let split = |x: Tensor, h: usize, l: usize| -> candle_core::Result<Tensor> {
             x.reshape((n, l, h, self.head_dim))?
                 .transpose(1, 2)?
-                .to_dtype(DType::F32)?
                 .contiguous()
         };
         let q = split(self.wq.forward(q_in)?, self.heads, lq)?;
@@ -392,7 +394,21 @@ impl VitAttention {
         let v = split(self.wv.forward(kv_in)?, self.kv_heads, lk)?;
         let rep = self.heads / self.kv_heads;
         let (k, v) = (repeat_kv(k, rep)?, repeat_kv(v, rep)?);
-        let q = (q * (1.0 / (self.head_dim as f64).sqrt()))?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let heads_out = |out: Tensor| -> candle_core::Result<Tensor> {
+            out.transpose(1, 2)?
+                .reshape((n, lq, self.heads * self.head_dim))
+        };
+        if let Some(out) = bf16_ops::attention(&q, &k, &v, scale, None)? {
+            return self.wo.forward(&heads_out(out)?);
+        }
+        // Elsewhere the scores and softmax in f32 whatever the weights' dtype.
+        let (q, k, v) = (
+            q.to_dtype(DType::F32)?,
+            k.to_dtype(DType::F32)?,
+            v.to_dtype(DType::F32)?,
+        );
+        let q = (q * scale)?;
         // One crop at a time when the score matrix is large: the scores of a crop stay in cache.
         let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle_core::Result<Tensor> {
             softmax_last(&q.matmul(&k.t()?)?)?.matmul(v)
@@ -411,11 +427,7 @@ impl VitAttention {
         } else {
             attend(&q, &k, &v)?
         };
-        let out =
-            out.to_dtype(dtype)?
-                .transpose(1, 2)?
-                .reshape((n, lq, self.heads * self.head_dim))?;
-        self.wo.forward(&out)
+        self.wo.forward(&heads_out(out.to_dtype(dtype)?)?)
     }
 }
 
@@ -424,8 +436,8 @@ struct VitBlock {
     attention_norm: LayerNorm,
     attention: VitAttention,
     ffn_norm: LayerNorm,
-    w1: Linear,
-    w2: Linear,
+    w1: Dense,
+    w2: Dense,
 }
 
 impl VitBlock {
@@ -442,23 +454,23 @@ impl VitBlock {
                 vb.pp("attention"),
             )?,
             ffn_norm: layer_norm(e, v.image_norm_eps, vb.pp("ffn_norm"))?,
-            w1: linear(e, v.image_mlp_dim, vb.pp("feed_forward").pp("w1"))?,
-            w2: linear(v.image_mlp_dim, e, vb.pp("feed_forward").pp("w2"))?,
+            w1: dense(e, v.image_mlp_dim, vb.pp("feed_forward").pp("w1"))?,
+            w2: dense(v.image_mlp_dim, e, vb.pp("feed_forward").pp("w2"))?,
         })
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self.attention_norm.forward(x)?;
-        let x = (x + self.attention.forward(&h, &h)?)?;
+        let x = bf16_ops::add(x, &self.attention.forward(&h, &h)?)?;
         let h = self.ffn_norm.forward(&x)?;
-        &x + self.w2.forward(&quick_gelu(&self.w1.forward(&h)?)?)?
+        bf16_ops::add(&x, &self.w2.forward(&quick_gelu(&self.w1.forward(&h)?)?)?)
     }
 }
 
 /// The CLIP ViT as Molmo uses it: no post-LN, only the blocks up to the deepest selected one run.
 #[derive(Debug, Clone)]
 struct VisionTransformer {
-    patch_embedding: Linear,
+    patch_embedding: Dense,
     class_embedding: Tensor,
     positional_embedding: Tensor,
     pre_ln: LayerNorm,
@@ -474,7 +486,7 @@ impl VisionTransformer {
             .map(|i| VitBlock::new(v, blocks_vb.pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
-            patch_embedding: linear_no_bias(v.patch_dim(), e, vb.pp("patch_embedding"))?,
+            patch_embedding: dense_no_bias(v.patch_dim(), e, vb.pp("patch_embedding"))?,
             class_embedding: vb.get(e, "class_embedding")?,
             positional_embedding: vb.get((v.image_num_pos, e), "positional_embedding")?,
             pre_ln: layer_norm(e, v.image_norm_eps, vb.pp("pre_ln"))?,
@@ -554,9 +566,9 @@ pub struct VisionBackbone {
     vit: VisionTransformer,
     pad_embed: Tensor,
     pooling: VitAttention,
-    w1: Linear,
-    w2: Linear,
-    w3: Linear,
+    w1: Dense,
+    w2: Dense,
+    w3: Dense,
     cfg: VisionConfig,
 }
 
@@ -576,9 +588,9 @@ impl VisionBackbone {
                 v.image_head_dim,
                 vb.pp("image_pooling_2d"),
             )?,
-            w1: linear_no_bias(v.image_emb_dim, cfg.mlp_hidden(), proj.pp("w1"))?,
-            w2: linear_no_bias(cfg.mlp_hidden(), cfg.hidden_size, proj.pp("w2"))?,
-            w3: linear_no_bias(v.image_emb_dim, cfg.mlp_hidden(), proj.pp("w3"))?,
+            w1: dense_no_bias(v.image_emb_dim, cfg.mlp_hidden(), proj.pp("w1"))?,
+            w2: dense_no_bias(cfg.mlp_hidden(), cfg.hidden_size, proj.pp("w2"))?,
+            w3: dense_no_bias(v.image_emb_dim, cfg.mlp_hidden(), proj.pp("w3"))?,
             cfg: v.clone(),
         })
     }
@@ -703,6 +715,9 @@ impl Module for RmsNorm {
             }
             return candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps as f32);
         }
+        if let Some(y) = bf16_ops::rms_norm(x, &self.weight, self.eps)? {
+            return Ok(y);
+        }
         let xf = x.to_dtype(DType::F32)?;
         let ms = xf.sqr()?.mean_keepdim(D::Minus1)?;
         let normed = xf
@@ -816,11 +831,13 @@ impl DecoderBlock {
         let lk = k.dim(2)?;
         let rep = nh / nkv;
         // GQA without copying K/V: the `rep` query heads of a group attend as one longer query.
-        let q = (q.reshape((b, nkv, rep * l, hd))? * (1.0 / (hd as f64).sqrt()))?;
-        let mut att = q.matmul(&k.t()?)?;
-        if l > 1 {
-            let mask: Vec<f32> = (0..l)
-                .flat_map(|i| {
+        let q = q.reshape((b, nkv, rep * l, hd))?;
+        let scale = 1.0 / (hd as f64).sqrt();
+        // Causal mask over the `rep * l` query rows of a group (f32: added where the softmax
+        // computes; adding 0 or -inf is exact, so half-precision scores give the same result).
+        let mask = (l > 1)
+            .then(|| {
+                let row = |i: usize| {
                     (0..lk).map(move |j| {
                         if j > start + i {
                             f32::NEG_INFINITY
@@ -828,26 +845,39 @@ impl DecoderBlock {
                             0.0
                         }
                     })
-                })
-                .collect();
-            let mask = Tensor::from_vec(mask, (l, lk), x.device())?.to_dtype(att.dtype())?;
-            att = att
-                .reshape((b, nkv, rep, l, lk))?
-                .broadcast_add(&mask)?
-                .reshape((b, nkv, rep * l, lk))?;
-        }
-        let att = softmax_last(&att)?;
-        let out = att
-            .matmul(&v)?
+                };
+                let mask: Vec<f32> = (0..rep * l).flat_map(|r| row(r % l)).collect();
+                Tensor::from_vec(mask, (rep * l, lk), x.device())
+            })
+            .transpose()?;
+        let out = match bf16_ops::attention(&q, &k, &v, scale, mask.as_ref())? {
+            Some(out) => out,
+            None => {
+                let q = (q * scale)?;
+                let mut att = q.matmul(&k.t()?)?;
+                let att_dtype = att.dtype();
+                if let Some(mask) = &mask {
+                    att = att.to_dtype(DType::F32)?.broadcast_add(mask)?;
+                }
+                softmax_last(&att)?.to_dtype(att_dtype)?.matmul(&v)?
+            }
+        };
+        let out = out
             .reshape((b, nh, l, hd))?
             .transpose(1, 2)?
             .reshape((b, l, nh * hd))?;
-        let x = (x + self.attn_out.forward(&out)?)?;
+        let x = bf16_ops::add(x, &self.attn_out.forward(&out)?)?;
         let h = self.ff_norm.forward(&x)?;
         let u = self.ff_proj.forward(&h)?;
-        let up = u.narrow(2, 0, self.mlp_hidden)?;
-        let gate = u.narrow(2, self.mlp_hidden, self.mlp_hidden)?;
-        &x + self.ff_out.forward(&(candle_nn::ops::silu(&gate)? * up)?)?
+        let act = match bf16_ops::swiglu(&u, self.mlp_hidden)? {
+            Some(act) => act,
+            None => {
+                let up = u.narrow(2, 0, self.mlp_hidden)?;
+                let gate = u.narrow(2, self.mlp_hidden, self.mlp_hidden)?;
+                (candle_nn::ops::silu(&gate)? * up)?
+            }
+        };
+        bf16_ops::add(&x, &self.ff_out.forward(&act)?)
     }
 }
 

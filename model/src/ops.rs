@@ -6,6 +6,8 @@
 use candle_core::{CpuStorage, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
+use crate::simd::{exp, kernel, max, sum_map};
+
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
 
 thread_local! {
@@ -78,11 +80,14 @@ pub(crate) fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
     if matches!(dtype, DType::BF16 | DType::F16) {
         return softmax_last(&x.to_dtype(DType::F32)?)?.to_dtype(dtype);
     }
-    if !differentiable() {
-        return candle_nn::ops::softmax_last_dim(x);
-    }
     if fused(x) {
-        x.contiguous()?.apply_op1(SoftmaxLast)
+        let x = x.contiguous()?;
+        if !differentiable() {
+            return x.apply_op1_no_bwd(&SoftmaxLast);
+        }
+        x.apply_op1(SoftmaxLast)
+    } else if !differentiable() {
+        candle_nn::ops::softmax_last_dim(x)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
     }
@@ -101,17 +106,7 @@ impl candle_core::CustomOp1 for SoftmaxLast {
         let mut dst = vec![0f32; src.len()];
         dst.par_chunks_mut(d)
             .zip(src.par_chunks(d))
-            .for_each(|(o, x)| {
-                let m = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let mut sum = 0f32;
-                for (o, &v) in o.iter_mut().zip(x) {
-                    *o = (v - m).exp();
-                    sum += *o;
-                }
-                for o in o.iter_mut() {
-                    *o /= sum;
-                }
-            });
+            .for_each(|(o, x)| softmax_row(o, x));
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
 
@@ -126,6 +121,19 @@ impl candle_core::CustomOp1 for SoftmaxLast {
             &grad_res.contiguous()?,
             &SoftmaxLastBwd,
         )?))
+    }
+}
+
+kernel! {
+    fn softmax_row(o: &mut [f32], x: &[f32]) {
+        let m = max(x);
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = exp(v - m);
+        }
+        let inv = 1.0 / sum_map(o, |v| v);
+        for o in o.iter_mut() {
+            *o *= inv;
+        }
     }
 }
 
@@ -159,6 +167,9 @@ impl candle_core::CustomOp2 for SoftmaxLastBwd {
 /// `x * sigmoid(1.702 x)`, CLIP's activation. On CPU f32 one fused, parallel pass (the composed
 /// ops would make three passes, one of them single-threaded); elsewhere the composed ops.
 pub(crate) fn quick_gelu(x: &Tensor) -> candle_core::Result<Tensor> {
+    if let Some(y) = crate::bf16_ops::quick_gelu(x)? {
+        return Ok(y);
+    }
     if fused(x) {
         x.contiguous()?.apply_op1(QuickGelu)
     } else {
@@ -167,6 +178,14 @@ pub(crate) fn quick_gelu(x: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 struct QuickGelu;
+
+kernel! {
+    fn quick_gelu_rows(d: &mut [f32], s: &[f32]) {
+        for (d, &x) in d.iter_mut().zip(s) {
+            *d = x / (1.0 + exp(-1.702 * x));
+        }
+    }
+}
 
 impl candle_core::CustomOp1 for QuickGelu {
     fn name(&self) -> &'static str {
@@ -178,11 +197,7 @@ impl candle_core::CustomOp1 for QuickGelu {
         let mut dst = vec![0f32; src.len()];
         dst.par_chunks_mut(1 << 14)
             .zip(src.par_chunks(1 << 14))
-            .for_each(|(d, s)| {
-                for (d, &x) in d.iter_mut().zip(s) {
-                    *d = x / (1.0 + (-1.702 * x).exp());
-                }
-            });
+            .for_each(|(d, s)| quick_gelu_rows(d, s));
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
 

@@ -8,7 +8,9 @@ use std::sync::Arc;
 
 use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{DType, Module, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::dense::Dense;
 
 /// A weight-only quantization of the decoder's matrices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -118,7 +120,7 @@ pub const DEQUANTIZE_ROWS: usize = 32;
 /// `x W^T (+ b)` with a dense or a block-quantized `W` (kept with its full tensor name).
 #[derive(Debug, Clone)]
 pub(crate) enum Proj {
-    Dense(Linear),
+    Dense(Dense),
     Quantized {
         name: String,
         w: Arc<QTensor>,
@@ -159,7 +161,7 @@ impl Proj {
                 w,
                 bias: b()?,
             },
-            None => Proj::Dense(Linear::new(vb.get((out_dim, in_dim), "weight")?, b()?)),
+            None => Proj::Dense(Dense::new(vb.get((out_dim, in_dim), "weight")?, b()?)),
         })
     }
 
@@ -182,7 +184,7 @@ impl Module for Proj {
                     // Many rows (a prefill): one dense matrix for this product and the f32
                     // GEMM beat a block dot product per row, as llama.cpp does for batches.
                     let w = w.dequantize(x.device())?.to_dtype(x.dtype())?;
-                    return Linear::new(w, bias.clone()).forward(x);
+                    return Dense::new(w, bias.clone()).forward(x);
                 }
                 let y = mm.forward(&x.contiguous()?)?;
                 match bias {

@@ -1,20 +1,26 @@
 //! The tiny random Molmo (`molmo-tiny/`) held in bf16 or f16 and with a q8/q4 decoder, against the
 //! reference's f32 outputs: logits at the stored positions within the documented tolerance
 //! (a fraction of the largest logit), the teacher-forced argmax wherever the reference's top-2
-//! margin is wider than twice that, and for bf16/f16 the reference's greedy tokens exactly.
+//! margin is wider than twice that, the same over the reference's greedy tokens (teacher forced,
+//! with the margins of our f32 model, which matches the reference within 1e-4), and for bf16/f16
+//! on candle's kernels the reference's greedy tokens exactly.
 //!
 //! Tolerances (measured worst in brackets): bf16 1% (0.7%); f16 1% (passes); q8 2% (1.0%);
 //! q4 10% (5.4%). The fixture is 24 wide, so q8/q4 quantize only its 64-wide `ff_out` matrices
 //! (rows must be a multiple of 32) and keep the rest in f32. A random model's logits have
 //! near-ties everywhere: quantized greedy decoding may take another token where the reference's
 //! margin is below the quantization error, so only bf16 and f16 must reproduce the whole greedy
-//! sequence (the trained pointer fixture's answer is checked in every format in
-//! `infer/tests/predict.rs`).
+//! sequence, and bf16 only on candle's kernels: oneDNN's AMX products (feature `onednn`) sum in
+//! another order, which flips near-ties of this random model (e.g. at the second generated token
+//! of the text prompt) while every clear position agrees (the trained pointer fixture's answer
+//! is checked in every format in `infer/tests/predict.rs`).
 
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use graspmolmo_model::{GenerationConfig, Molmo, Quantization, WeightFormat};
+use graspmolmo_model::{
+    bf16_kernels, Bf16Kernels, EncodedImage, GenerationConfig, Molmo, Quantization, WeightFormat,
+};
 use graspmolmo_tests::{
     f32s, fixture, i64s, load_safetensors as load, tiny_image_prompt, u32s, TinyImagePrompt,
 };
@@ -95,6 +101,63 @@ fn check_clear_argmax(
     checked
 }
 
+/// Whether `format` must give the reference's whole greedy sequence (see the module doc).
+fn exact_greedy(format: WeightFormat) -> bool {
+    format.quantization.is_none()
+        && (format.dtype != DType::BF16 || bf16_kernels() == Bf16Kernels::Candle)
+}
+
+/// Teacher forced over the prompt and the reference's greedy tokens `want`: wherever our f32
+/// model's top-1 logit leads its runner-up by more than twice the tolerance, `model`'s argmax
+/// is the reference's next token. Returns how many generated positions were that clear.
+fn check_generated_argmax(
+    model: &Molmo,
+    ids: &[u32],
+    image: Option<&graspmolmo_model::ImageInputs>,
+    want: &[u32],
+    tol: f32,
+    what: &str,
+) -> usize {
+    let f32_model = Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).unwrap();
+    let full: Vec<u32> = ids.iter().chain(&want[..want.len() - 1]).copied().collect();
+    let rows = |m: &Molmo| -> Vec<Vec<f32>> {
+        let mut x = m.embed(std::slice::from_ref(&full)).unwrap();
+        if let Some(image) = image {
+            let encoded: EncodedImage = m.encode_image(image).unwrap();
+            x = m.inject(&x, &encoded).unwrap();
+        }
+        let (hidden, _) = m.decode_hidden(x, &mut m.new_cache(), false).unwrap();
+        let hidden = hidden.i((.., ids.len() - 1..)).unwrap();
+        m.logits(&hidden)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    let (reference, ours) = (rows(&f32_model), rows(model));
+    let mut clear = 0;
+    for (j, (r, o)) in reference.iter().zip(&ours).enumerate() {
+        let mut sorted = r.clone();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        let scale = sorted[0].abs().max(sorted[sorted.len() - 1].abs());
+        assert_eq!(
+            graspmolmo_model::generation::argmax(r),
+            want[j],
+            "{what}: our f32 at generated token {j}"
+        );
+        if sorted[0] - sorted[1] > 2.0 * tol * scale {
+            clear += 1;
+            assert_eq!(
+                graspmolmo_model::generation::argmax(o),
+                want[j],
+                "{what}: argmax at generated token {j}"
+            );
+        }
+    }
+    clear
+}
+
 #[test]
 fn text_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
     // The reference's prompt ids (equal to outputs.json's, see molmo_parity.rs).
@@ -111,7 +174,8 @@ fn text_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
             .unwrap();
         check_logits(&model, &hidden, &refs, tol, &what);
         let _clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
-        if format.quantization.is_none() {
+        check_generated_argmax(&model, &ids, None, &want, tol, &what);
+        if exact_greedy(format) {
             let cfg = GenerationConfig {
                 max_new_tokens: want.len(),
                 stop_tokens: vec![],
@@ -140,7 +204,12 @@ fn image_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
         check_logits(&model, &hidden, &refs, tol, &what);
         let clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
         assert!(clear > 0, "{what}: no position with a clear margin");
-        if format.quantization.is_none() {
+        let generated = check_generated_argmax(&model, &ids, Some(&image), &want, tol, &what);
+        eprintln!(
+            "{what}: {generated} of {} generated tokens with a clear margin",
+            want.len()
+        );
+        if exact_greedy(format) {
             let cfg = GenerationConfig {
                 max_new_tokens: want.len(),
                 stop_tokens: vec![],

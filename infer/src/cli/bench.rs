@@ -279,7 +279,7 @@ fn bench_model(
         println!("{}", serde_json::to_string(&r)?);
     } else {
         let threads = candle_core::utils::get_num_threads();
-        println!("model: hidden {} x {} layers, vision {} x {} layers; input {} tokens, {} crops; {threads} threads; {} runs", cfg.hidden_size, cfg.num_hidden_layers, cfg.vision.image_emb_dim, cfg.vision.image_num_layers, r.seq_len, r.crops, runs);
+        println!("model: hidden {} x {} layers, vision {} x {} layers; input {} tokens, {} crops; {threads} threads; {} runs; bf16 products: {:?}", cfg.hidden_size, cfg.num_hidden_layers, cfg.vision.image_emb_dim, cfg.vision.image_num_layers, r.seq_len, r.crops, runs, r.bf16_kernels);
         println!("| stage | median | runs |");
         println!("|---|---|---|");
         let fmt = |v: &[f64]| {

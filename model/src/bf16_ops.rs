@@ -1,0 +1,385 @@
+//! Fused CPU kernels for bf16 activations (inference only). candle's bf16 elementwise ops
+//! convert and round one element at a time and came to most of a bf16 forward's time; these
+//! read bf16, compute in f32 and round once per output, rows in parallel. Each entry point
+//! falls back to candle's composed ops where it does not apply (other dtypes, devices,
+//! shapes, or while gradients are recorded).
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, D};
+use half::bf16;
+use rayon::prelude::*;
+
+use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map};
+
+type OpResult = candle_core::Result<(CpuStorage, Shape)>;
+
+/// Elements per parallel task.
+const CHUNK: usize = 1 << 14;
+
+fn applies(x: &Tensor) -> bool {
+    x.dtype() == DType::BF16 && x.device().is_cpu() && !crate::ops::differentiable()
+}
+
+fn data<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [bf16]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::BF16(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("{what} must be a contiguous bf16 tensor"),
+    }
+}
+
+/// `a b` of bf16 `[B, M, K]` and `[B, K, N]` tensors with the product in `out`, through oneDNN
+/// where the crate has it and the CPU suits; `None` means: use candle's matmul.
+pub(crate) fn batched_matmul(
+    a: &Tensor,
+    b: &Tensor,
+    out: DType,
+) -> candle_core::Result<Option<Tensor>> {
+    #[cfg(feature = "onednn")]
+    return crate::onednn::batched_matmul(a, b, out);
+    #[cfg(not(feature = "onednn"))]
+    {
+        let _ = (a, b, out);
+        Ok(None)
+    }
+}
+
+/// Attention of bf16 heads `q` [N, H, Lq, D], `k` and `v` [N, H, Lk, D] (already expanded to
+/// H heads) through oneDNN: scores in f32, `mask` (broadcast over [N, H], e.g. causal 0/-inf)
+/// added to them, the softmax rounded to bf16 and multiplied by `v`. `None` where oneDNN does
+/// not apply, for the caller's own path.
+pub(crate) fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    mask: Option<&Tensor>,
+) -> candle_core::Result<Option<Tensor>> {
+    if !applies(q) {
+        return Ok(None);
+    }
+    let (n, h, lq, d) = q.dims4()?;
+    let lk = k.dim(2)?;
+    let q3 = (q.reshape((n * h, lq, d))? * scale)?;
+    let k3 = k.reshape((n * h, lk, d))?;
+    let Some(scores) = batched_matmul(&q3, &k3.t()?, DType::F32)? else {
+        return Ok(None);
+    };
+    let scores = match mask {
+        Some(m) => scores
+            .reshape((n, h, lq, lk))?
+            .broadcast_add(m)?
+            .reshape((n * h, lq, lk))?,
+        None => scores,
+    };
+    let probs = scores.apply_op1_no_bwd(&SoftmaxToBf16)?;
+    let v3 = v.reshape((n * h, lk, d))?;
+    batched_matmul(&probs, &v3, DType::BF16)?
+        .map(|o| o.reshape((n, h, lq, d)))
+        .transpose()
+}
+
+/// Softmax over the last axis of contiguous f32 rows, written as bf16.
+struct SoftmaxToBf16;
+
+impl CustomOp1 for SoftmaxToBf16 {
+    fn name(&self) -> &'static str {
+        "softmax-to-bf16"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> OpResult {
+        let x = crate::ops::contiguous_f32(s, l, "softmax input")?;
+        let d = l.dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![bf16::ZERO; x.len()];
+        // Rows in tasks of 32, each with one f32 row of exponentials (computed once).
+        out.par_chunks_mut(d * 32)
+            .zip(x.par_chunks(d * 32))
+            .for_each(|(o, x)| {
+                let mut exps = vec![0f32; d];
+                for (o, x) in o.chunks_mut(d).zip(x.chunks(d)) {
+                    softmax_row(o, x, &mut exps);
+                }
+            });
+        Ok((CpuStorage::BF16(out), l.shape().clone()))
+    }
+}
+
+/// `a + b` for two tensors of one shape (a residual connection).
+pub(crate) fn add(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    if applies(a) && b.dtype() == DType::BF16 && a.dims() == b.dims() {
+        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &Add);
+    }
+    a + b
+}
+
+struct Add;
+
+impl CustomOp2 for Add {
+    fn name(&self) -> &'static str {
+        "bf16-add"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let (a, b) = (data(s1, l1, "add lhs")?, data(s2, l2, "add rhs")?);
+        if a.len() != b.len() {
+            candle_core::bail!("bf16 add of {} and {} elements", a.len(), b.len());
+        }
+        let mut out = vec![bf16::ZERO; a.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+            .for_each(|(o, (a, b))| add_rows(o, a, b));
+        Ok((CpuStorage::BF16(out), l1.shape().clone()))
+    }
+}
+
+/// `x * sigmoid(1.702 x)` (CLIP's quick_gelu) in one pass, or `None` where it does not apply.
+pub(crate) fn quick_gelu(x: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    if !applies(x) {
+        return Ok(None);
+    }
+    x.contiguous()?.apply_op1_no_bwd(&QuickGelu).map(Some)
+}
+
+struct QuickGelu;
+
+impl CustomOp1 for QuickGelu {
+    fn name(&self) -> &'static str {
+        "bf16-quick-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> OpResult {
+        let x = data(s, l, "quick_gelu input")?;
+        let mut out = vec![bf16::ZERO; x.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .for_each(|(o, x)| quick_gelu_rows(o, x));
+        Ok((CpuStorage::BF16(out), l.shape().clone()))
+    }
+}
+
+/// `silu(gate) * up` of a SwiGLU whose input holds `up` in the first `hidden` columns of the
+/// last axis and `gate` in the next `hidden`, or `None` where it does not apply.
+pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Option<Tensor>> {
+    if !applies(u) || u.dim(D::Minus1)? != 2 * hidden {
+        return Ok(None);
+    }
+    u.contiguous()?
+        .apply_op1_no_bwd(&SwiGlu { hidden })
+        .map(Some)
+}
+
+struct SwiGlu {
+    hidden: usize,
+}
+
+impl CustomOp1 for SwiGlu {
+    fn name(&self) -> &'static str {
+        "bf16-swiglu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> OpResult {
+        let h = self.hidden;
+        let u = data(s, l, "swiglu input")?;
+        let rows = u.len() / (2 * h).max(1);
+        let mut out = vec![bf16::ZERO; rows * h];
+        out.par_chunks_mut(h)
+            .zip(u.par_chunks(2 * h))
+            .for_each(|(o, u)| {
+                let (up, gate) = u.split_at(h);
+                swiglu_row(o, up, gate)
+            });
+        let mut dims = l.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = h;
+        }
+        Ok((CpuStorage::BF16(out), Shape::from(dims)))
+    }
+}
+
+/// RMS norm of bf16 rows with a bf16 weight, rounded as the reference does: the normalised row
+/// in f32, cast to bf16, then multiplied by the weight in bf16. `None` where it does not apply.
+pub(crate) fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> candle_core::Result<Option<Tensor>> {
+    if !applies(x) || w.dtype() != DType::BF16 || w.dims1()? != x.dim(D::Minus1)? {
+        return Ok(None);
+    }
+    x.contiguous()?
+        .apply_op2_no_bwd(&w.contiguous()?, &RmsNorm { eps: eps as f32 })
+        .map(Some)
+}
+
+struct RmsNorm {
+    eps: f32,
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "bf16-rms-norm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let (x, w) = (
+            data(s1, l1, "rms_norm input")?,
+            data(s2, l2, "rms_norm weight")?,
+        );
+        let d = w.len().max(1);
+        let mut out = vec![bf16::ZERO; x.len()];
+        let eps = self.eps;
+        out.par_chunks_mut(d)
+            .zip(x.par_chunks(d))
+            .for_each(|(o, x)| rms_row(o, x, w, eps));
+        Ok((CpuStorage::BF16(out), l1.shape().clone()))
+    }
+}
+
+kernel! {
+    fn add_rows(o: &mut [bf16], a: &[bf16], b: &[bf16]) {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = bf16_of(f32_of(a) + f32_of(b));
+        }
+    }
+}
+
+kernel! {
+    fn quick_gelu_rows(o: &mut [bf16], x: &[bf16]) {
+        // Rounded after each step as candle's composed bf16 ops round (`x * 1.702` with the
+        // constant in bf16, then `1 / (exp(-t) + 1)`, then the product), so that the fused
+        // kernel gives the composed ops' results.
+        let c = f32_of(bf16_of(1.702));
+        for (o, &x) in o.iter_mut().zip(x) {
+            let x = f32_of(x);
+            let t = f32_of(bf16_of(x * c));
+            let e = f32_of(bf16_of(exp(-t)));
+            let d = f32_of(bf16_of(e + 1.0));
+            let s = f32_of(bf16_of(1.0 / d));
+            *o = bf16_of(x * s);
+        }
+    }
+}
+
+kernel! {
+    /// As candle's composed bf16 ops round: `g / (1 + exp(-g))` step by step, then the product.
+    fn swiglu_row(o: &mut [bf16], up: &[bf16], gate: &[bf16]) {
+        for ((o, &up), &g) in o.iter_mut().zip(up).zip(gate) {
+            let g = f32_of(g);
+            let e = f32_of(bf16_of(exp(-g)));
+            let silu = f32_of(bf16_of(g / f32_of(bf16_of(1.0 + e))));
+            *o = bf16_of(silu * f32_of(up));
+        }
+    }
+}
+
+kernel! {
+    fn rms_row(o: &mut [bf16], x: &[bf16], w: &[bf16], eps: f32) {
+        let ms = x.iter().map(|&v| f32_of(v) * f32_of(v)).sum::<f32>() / x.len().max(1) as f32;
+        let denom = (ms + eps).sqrt();
+        for ((o, &x), &w) in o.iter_mut().zip(x).zip(w) {
+            let normed = f32_of(bf16_of(f32_of(x) / denom));
+            *o = bf16_of(normed * f32_of(w));
+        }
+    }
+}
+
+kernel! {
+    /// Softmax of one f32 row, written as bf16.
+    fn softmax_row(o: &mut [bf16], x: &[f32], exps: &mut [f32]) {
+        let m = max(x);
+        for (e, &v) in exps.iter_mut().zip(x) {
+            *e = exp(v - m);
+        }
+        let inv = 1.0 / sum_map(exps, |v| v);
+        for (o, &e) in o.iter_mut().zip(exps.iter()) {
+            *o = bf16_of(e * inv);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Seeded values in [-scale, scale), in bf16.
+    fn values(len: usize, scale: f32, seed: u64) -> Tensor {
+        let mut state = seed | 1;
+        let v: Vec<f32> = (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                scale * (2.0 * ((state >> 11) as f32 / (1u64 << 53) as f32) - 1.0)
+            })
+            .collect();
+        Tensor::from_vec(v, len, &Device::Cpu)
+            .and_then(|t| t.to_dtype(DType::BF16))
+            .expect("cpu tensor")
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let (a, b) = (
+            a.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
+            b.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
+        );
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    /// The residual add rounds as candle's bf16 add does: bit-identical.
+    #[test]
+    fn add_equals_candles_bf16_add() {
+        let (a, b) = (values(3 * 1000, 4.0, 1), values(3 * 1000, 4.0, 2));
+        let (a, b) = (a.reshape((3, 1000)).unwrap(), b.reshape((3, 1000)).unwrap());
+        assert_eq!(
+            max_abs_diff(&add(&a, &b).unwrap(), &(&a + &b).unwrap()),
+            0.0
+        );
+    }
+
+    /// The fused activations and norm against the composed candle ops in bf16: within one or
+    /// two bf16 roundings (the composed ops round after each step; the fused ones once).
+    #[test]
+    fn fused_kernels_match_the_composed_ops() {
+        let h = 96;
+        let u = values(4 * 2 * h, 3.0, 3).reshape((4, 2 * h)).unwrap();
+        let composed = (candle_nn::ops::silu(&u.narrow(1, h, h).unwrap()).unwrap()
+            * u.narrow(1, 0, h).unwrap())
+        .unwrap();
+        let fused = swiglu(&u, h).unwrap().expect("bf16 on the CPU");
+        assert_eq!(fused.dims(), &[4, h]);
+        // Outputs up to |3 * 3|: two bf16 roundings at that size are below 0.08.
+        assert!(max_abs_diff(&fused, &composed) < 0.08);
+
+        let x = values(4 * 256, 3.0, 4).reshape((4, 256)).unwrap();
+        let composed = (&x * candle_nn::ops::sigmoid(&(&x * 1.702).unwrap()).unwrap()).unwrap();
+        let fused = quick_gelu(&x).unwrap().expect("bf16 on the CPU");
+        assert!(max_abs_diff(&fused, &composed) < 0.05);
+
+        let w = values(256, 2.0, 5);
+        let xf = x.to_dtype(DType::F32).unwrap();
+        let ms = xf.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+        let composed = xf
+            .broadcast_div(&(ms + 1e-6).unwrap().sqrt().unwrap())
+            .unwrap()
+            .to_dtype(DType::BF16)
+            .unwrap()
+            .broadcast_mul(&w)
+            .unwrap();
+        let fused = rms_norm(&x, &w, 1e-6).unwrap().expect("bf16 on the CPU");
+        // Normalised values are ~1 and weights up to 2: one rounding there is below 0.016.
+        assert!(max_abs_diff(&fused, &composed) < 0.02);
+    }
+
+    /// Off the bf16 CPU path every entry point defers to candle.
+    #[test]
+    fn other_dtypes_fall_back() {
+        let x = values(8, 1.0, 6).to_dtype(DType::F32).unwrap();
+        assert!(quick_gelu(&x).unwrap().is_none());
+        assert!(swiglu(&x, 4).unwrap().is_none());
+        let _scope = crate::AutogradScope::enter();
+        let b = values(8, 1.0, 7);
+        assert!(quick_gelu(&b).unwrap().is_none());
+    }
+}
