@@ -102,11 +102,29 @@ def main():
         "dtype": args.dtype,
     }
 
+    class Clock:
+        """A generation streamer that notes when the prompt and each new token arrive."""
+
+        def __init__(self):
+            self.times = []
+
+        def put(self, value):
+            self.times.append(time.perf_counter())
+
+        def end(self):
+            pass
+
     def generate(n):
+        """(seconds to the first token, seconds per token after it) of one greedy generate."""
         gc = GenerationConfig(max_new_tokens=n, min_new_tokens=n, do_sample=False, use_cache=True)
+        clock = Clock()
         t = time.perf_counter()
-        model.generate_from_batch(batch, gc)
-        return time.perf_counter() - t
+        model.generate_from_batch(batch, gc, streamer=clock)
+        # put() is called with the prompt, then once per new token.
+        tokens = clock.times[1:]
+        if len(tokens) != n:
+            sys.exit(f"error: the streamer saw {len(tokens)} tokens, not {n}")
+        return tokens[0] - t, (tokens[-1] - tokens[0]) / max(n - 1, 1)
 
     backbone = model.model.vision_backbone
     with torch.inference_mode():
@@ -130,10 +148,9 @@ def main():
                 out["prefill_s"].append(time.perf_counter() - t)
             finally:
                 backbone.forward = real_forward
-            first = generate(1)
+            first, per_token = generate(1 + args.new_tokens)
             out["first_token_s"].append(first)
-            more = generate(1 + args.new_tokens)
-            out["decode_ms_per_token"].append(1e3 * (more - first) / args.new_tokens)
+            out["decode_ms_per_token"].append(1e3 * per_token)
             print(f"reference run: vision {out['vision_s'][-1]:.2f} s, prefill {out['prefill_s'][-1]:.2f} s, "
                   f"first token {first:.2f} s, decode {out['decode_ms_per_token'][-1]:.0f} ms/token",
                   file=sys.stderr)

@@ -66,24 +66,26 @@ extern "C" int graspmolmo_onednn_linear(int64_t m, int64_t k, int64_t n, int f32
 
 // c[i] = a[i] b[i] for i < batch, a: [batch, m, k] and b: [batch, k, n] read through their
 // element strides (batch, row, column), so a transposed view needs no copy; c: [batch, m, n]
-// contiguous, bf16 (c_f32 = 0) or f32 (c_f32 = 1). Returns 0, or 1 with a message in err.
-extern "C" int graspmolmo_onednn_matmul_bf16(int64_t batch, int64_t m, int64_t k, int64_t n,
-                                             const uint16_t* a, const int64_t* a_strides,
-                                             const uint16_t* b, const int64_t* b_strides, void* c,
-                                             int c_f32, char* err, size_t err_len) {
+// contiguous. a and b are bf16 (ab_f32 = 0) or f32 (ab_f32 = 1), c is bf16 (c_f32 = 0) or f32
+// (c_f32 = 1). Returns 0, or 1 with a message in err.
+extern "C" int graspmolmo_onednn_matmul(int64_t batch, int64_t m, int64_t k, int64_t n, int ab_f32,
+                                        const void* a, const int64_t* a_strides, const void* b,
+                                        const int64_t* b_strides, void* c, int c_f32, char* err,
+                                        size_t err_len) {
     using dnnl::memory;
     try {
         dnnl::engine& engine = cpu_engine();
         thread_local dnnl::stream stream(engine);
+        const auto f32 = memory::data_type::f32;
         const auto bf16 = memory::data_type::bf16;
-        memory::desc a_md({batch, m, k}, bf16, {a_strides[0], a_strides[1], a_strides[2]});
-        memory::desc b_md({batch, k, n}, bf16, {b_strides[0], b_strides[1], b_strides[2]});
-        memory::desc c_md({batch, m, n}, c_f32 != 0 ? memory::data_type::f32 : bf16,
-                          {m * n, n, 1});
+        const auto ab = ab_f32 != 0 ? f32 : bf16;
+        memory::desc a_md({batch, m, k}, ab, {a_strides[0], a_strides[1], a_strides[2]});
+        memory::desc b_md({batch, k, n}, ab, {b_strides[0], b_strides[1], b_strides[2]});
+        memory::desc c_md({batch, m, n}, c_f32 != 0 ? f32 : bf16, {m * n, n, 1});
         dnnl::matmul::primitive_desc pd(dnnl::matmul::desc(a_md, b_md, c_md), engine);
         dnnl::matmul op(pd);
-        memory a_mem(a_md, engine, const_cast<uint16_t*>(a));
-        memory b_mem(b_md, engine, const_cast<uint16_t*>(b));
+        memory a_mem(a_md, engine, const_cast<void*>(a));
+        memory b_mem(b_md, engine, const_cast<void*>(b));
         memory c_mem(c_md, engine, c);
         op.execute(stream, {{DNNL_ARG_SRC, a_mem}, {DNNL_ARG_WEIGHTS, b_mem}, {DNNL_ARG_DST, c_mem}});
         stream.wait();

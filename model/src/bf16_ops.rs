@@ -8,6 +8,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor
 use half::bf16;
 use rayon::prelude::*;
 
+use crate::dense::batched_matmul;
 use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map};
 
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
@@ -23,22 +24,6 @@ fn data<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'
     match (s, l.contiguous_offsets()) {
         (CpuStorage::BF16(v), Some((a, b))) => Ok(&v[a..b]),
         _ => candle_core::bail!("{what} must be a contiguous bf16 tensor"),
-    }
-}
-
-/// `a b` of bf16 `[B, M, K]` and `[B, K, N]` tensors with the product in `out`, through oneDNN
-/// where the crate has it and the CPU suits; `None` means: use candle's matmul.
-pub(crate) fn batched_matmul(
-    a: &Tensor,
-    b: &Tensor,
-    out: DType,
-) -> candle_core::Result<Option<Tensor>> {
-    #[cfg(feature = "onednn")]
-    return crate::onednn::batched_matmul(a, b, out);
-    #[cfg(not(feature = "onednn"))]
-    {
-        let _ = (a, b, out);
-        Ok(None)
     }
 }
 

@@ -1,7 +1,7 @@
-//! Dense linear layers (`x W^T + b`): candle's `Linear`, except that bf16 products on a CPU
-//! with AVX512-BF16/AMX go through oneDNN when the crate is built with the `onednn` feature.
+//! Dense products: linear layers (`x W^T + b`, candle's `Linear`) and batched matmuls, which on
+//! a CPU with AVX512-BF16/AMX go through oneDNN when the crate is built with the `onednn` feature.
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 /// The kernels that bf16 matrix products take in this build on this CPU.
@@ -61,5 +61,30 @@ impl Module for Dense {
             return Ok(y);
         }
         self.0.forward(x)
+    }
+}
+
+/// `a b` of `[B, M, K]` and `[B, K, N]` tensors (bf16 with the product in `out`, or f32) through
+/// oneDNN where the crate has it and the CPU suits; `None` means: use candle's matmul.
+pub(crate) fn batched_matmul(
+    a: &Tensor,
+    b: &Tensor,
+    out: DType,
+) -> candle_core::Result<Option<Tensor>> {
+    #[cfg(feature = "onednn")]
+    return crate::onednn::batched_matmul(a, b, out);
+    #[cfg(not(feature = "onednn"))]
+    {
+        let _ = (a, b, out);
+        Ok(None)
+    }
+}
+
+/// `a b` of two rank-3 `[B, M, K]`, `[B, K, N]` tensors of one dtype, the product in that dtype:
+/// oneDNN's where [`batched_matmul`] applies, else candle's.
+pub(crate) fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    match batched_matmul(a, b, a.dtype())? {
+        Some(c) => Ok(c),
+        None => a.matmul(b),
     }
 }

@@ -411,7 +411,15 @@ impl VitAttention {
         let q = (q * scale)?;
         // One crop at a time when the score matrix is large: the scores of a crop stay in cache.
         let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle_core::Result<Tensor> {
-            softmax_last(&q.matmul(&k.t()?)?)?.matmul(v)
+            let (n, h, l, d) = q.dims4()?;
+            let lk = k.dim(2)?;
+            let (q, k, v) = (
+                q.reshape((n * h, l, d))?,
+                k.reshape((n * h, lk, d))?,
+                v.reshape((n * h, lk, d))?,
+            );
+            let scores = crate::dense::matmul(&q, &k.t()?)?;
+            crate::dense::matmul(&softmax_last(&scores)?, &v)?.reshape((n, h, l, d))
         };
         let out = if n > 1 && lq * lk >= 1 << 16 {
             let parts = (0..n)
@@ -853,13 +861,18 @@ impl DecoderBlock {
         let out = match bf16_ops::attention(&q, &k, &v, scale, mask.as_ref())? {
             Some(out) => out,
             None => {
-                let q = (q * scale)?;
-                let mut att = q.matmul(&k.t()?)?;
+                let (q, k3, v3) = (
+                    (q * scale)?.reshape((b * nkv, rep * l, hd))?,
+                    k.reshape((b * nkv, lk, hd))?,
+                    v.reshape((b * nkv, lk, hd))?,
+                );
+                let mut att = crate::dense::matmul(&q, &k3.t()?)?.reshape((b, nkv, rep * l, lk))?;
                 let att_dtype = att.dtype();
                 if let Some(mask) = &mask {
                     att = att.to_dtype(DType::F32)?.broadcast_add(mask)?;
                 }
-                softmax_last(&att)?.to_dtype(att_dtype)?.matmul(&v)?
+                let att = softmax_last(&att)?.to_dtype(att_dtype)?;
+                crate::dense::matmul(&att.reshape((b * nkv, rep * l, lk))?, &v3)?
             }
         };
         let out = out

@@ -24,14 +24,15 @@ extern "C" {
         err: *mut c_char,
         err_len: usize,
     ) -> i32;
-    fn graspmolmo_onednn_matmul_bf16(
+    fn graspmolmo_onednn_matmul(
         batch: i64,
         m: i64,
         k: i64,
         n: i64,
-        a: *const u16,
+        ab_f32: i32,
+        a: *const std::ffi::c_void,
         a_strides: *const i64,
-        b: *const u16,
+        b: *const std::ffi::c_void,
         b_strides: *const i64,
         c: *mut std::ffi::c_void,
         c_f32: i32,
@@ -254,17 +255,21 @@ impl CustomOp3 for Linear {
     }
 }
 
-/// `a b` for bf16 `a` [B, M, K] and `b` [B, K, N] through oneDNN, the product in `out` (bf16 or
-/// f32). Either input may be a strided view (`k.t()` is read in place). `None` where it does not
-/// apply: other dtypes or devices, other ranks, or while gradients are recorded.
+/// `a b` for `a` [B, M, K] and `b` [B, K, N] through oneDNN: bf16 inputs with the product in
+/// `out` (bf16 or f32), or f32 inputs and product. Either input may be a strided view (`k.t()` is
+/// read in place). `None` where it does not apply: other dtypes or devices, other ranks, or while
+/// gradients are recorded.
 pub(crate) fn batched_matmul(
     a: &Tensor,
     b: &Tensor,
     out: DType,
 ) -> candle_core::Result<Option<Tensor>> {
-    let applies = a.dtype() == DType::BF16
-        && b.dtype() == DType::BF16
-        && matches!(out, DType::BF16 | DType::F32)
+    let dtype = a.dtype();
+    let applies = b.dtype() == dtype
+        && matches!(
+            (dtype, out),
+            (DType::BF16, DType::BF16 | DType::F32) | (DType::F32, DType::F32)
+        )
         && a.device().is_cpu()
         && a.rank() == 3
         && b.rank() == 3
@@ -288,14 +293,18 @@ struct BatchedMatmul {
     out_f32: bool,
 }
 
-/// The bf16 data of a strided CPU tensor from its first element, checked to hold every element
-/// the strides reach.
-fn strided_bf16<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [bf16]> {
-    let CpuStorage::BF16(v) = s else {
-        return Err(candle_core::Error::Msg(format!(
-            "oneDNN matmul: {what} must be bf16, got {:?}",
-            s.dtype()
-        )));
+/// The data of a strided bf16 or f32 CPU tensor from its first element, checked to hold every
+/// element the strides reach.
+fn strided<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<Data<'a>> {
+    let (len, data) = match s {
+        CpuStorage::BF16(v) => (v.len(), Data::Bf16(&v[..])),
+        CpuStorage::F32(v) => (v.len(), Data::F32(&v[..])),
+        _ => {
+            return Err(candle_core::Error::Msg(format!(
+                "oneDNN matmul: {what} must be bf16 or f32, got {:?}",
+                s.dtype()
+            )))
+        }
     };
     let last = l
         .dims()
@@ -304,13 +313,16 @@ fn strided_bf16<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::R
         .map(|(&d, &st)| d.saturating_sub(1) * st)
         .sum::<usize>();
     let start = l.start_offset();
-    if l.dims().contains(&0) || start + last >= v.len() {
+    if l.dims().contains(&0) || start + last >= len {
         return Err(candle_core::Error::Msg(format!(
             "oneDNN matmul: {what} of shape {:?} reaches past its storage",
             l.dims()
         )));
     }
-    Ok(&v[start..])
+    Ok(match data {
+        Data::Bf16(v) => Data::Bf16(&v[start..]),
+        Data::F32(v) => Data::F32(&v[start..]),
+    })
 }
 
 impl CustomOp2 for BatchedMatmul {
@@ -327,8 +339,13 @@ impl CustomOp2 for BatchedMatmul {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (batch, m, k) = l1.shape().dims3()?;
         let (_, _, n) = l2.shape().dims3()?;
-        let a = strided_bf16(s1, l1, "the left operand")?;
-        let b = strided_bf16(s2, l2, "the right operand")?;
+        let a = strided(s1, l1, "the left operand")?;
+        let b = strided(s2, l2, "the right operand")?;
+        if a.is_f32() != b.is_f32() || (a.is_f32() && !self.out_f32) {
+            return Err(candle_core::Error::Msg(
+                "oneDNN matmul: bf16 x bf16 -> bf16/f32 or f32 x f32 -> f32 only".into(),
+            ));
+        }
         let strides = |l: &Layout| -> [i64; 3] {
             let s = l.stride();
             [s[0] as i64, s[1] as i64, s[2] as i64]
@@ -338,17 +355,18 @@ impl CustomOp2 for BatchedMatmul {
         let mut err = [0 as c_char; 512];
         let mut call = |c: *mut std::ffi::c_void| {
             // SAFETY: `a` and `b` hold every element their strides reach (checked by
-            // `strided_bf16`), `c` has room for batch*m*n outputs of the requested type, and the
+            // `strided`), `c` has room for batch*m*n outputs of the requested type, and the
             // C side writes only `c` and `err` (within err's length).
             let rc = unsafe {
-                graspmolmo_onednn_matmul_bf16(
+                graspmolmo_onednn_matmul(
                     batch as i64,
                     m as i64,
                     k as i64,
                     n as i64,
-                    a.as_ptr().cast(),
+                    i32::from(a.is_f32()),
+                    a.ptr(),
                     sa.as_ptr(),
-                    b.as_ptr().cast(),
+                    b.ptr(),
                     sb.as_ptr(),
                     c,
                     i32::from(self.out_f32),
@@ -362,7 +380,7 @@ impl CustomOp2 for BatchedMatmul {
             // SAFETY: NUL-terminated by the C side's snprintf.
             let msg = unsafe { CStr::from_ptr(err.as_ptr()) }.to_string_lossy();
             Err(candle_core::Error::Msg(format!(
-                "oneDNN bf16 matmul {batch} x [{m} x {k}] x [{k} x {n}]: {msg}"
+                "oneDNN matmul {batch} x [{m} x {k}] x [{k} x {n}]: {msg}"
             )))
         };
         let storage = if self.out_f32 {
