@@ -255,10 +255,15 @@ impl CustomOp3 for Linear {
     }
 }
 
+/// Fewest rows per product (`M`) that [`batched_matmul`] takes. Decode's attention products
+/// have a handful: there a oneDNN call wakes OpenMP's workers, whose spinning then slows the
+/// rayon-parallel quantized products that follow (q8 decode took 129 instead of 56 ms/token).
+pub const MIN_BATCHED_ROWS: usize = 32;
+
 /// `a b` for `a` [B, M, K] and `b` [B, K, N] through oneDNN: bf16 inputs with the product in
 /// `out` (bf16 or f32), or f32 inputs and product. Either input may be a strided view (`k.t()` is
-/// read in place). `None` where it does not apply: other dtypes or devices, other ranks, or while
-/// gradients are recorded.
+/// read in place). `None` where it does not apply: other dtypes or devices, other ranks, fewer
+/// than [`MIN_BATCHED_ROWS`] rows, or while gradients are recorded.
 pub(crate) fn batched_matmul(
     a: &Tensor,
     b: &Tensor,
@@ -275,6 +280,7 @@ pub(crate) fn batched_matmul(
         && b.rank() == 3
         && a.dim(0)? == b.dim(0)?
         && a.dim(2)? == b.dim(1)?
+        && a.dim(1)? >= MIN_BATCHED_ROWS
         && !crate::ops::differentiable()
         && enabled();
     if !applies {
@@ -465,13 +471,13 @@ mod tests {
             rel_err(&got, &want)
         );
 
-        let (q, k) = (seeded(&[6, 7, 32], 4), seeded(&[6, 9, 32], 5));
+        let (q, k) = (seeded(&[6, 40, 32], 4), seeded(&[6, 9, 32], 5));
         let want = f(&q).matmul(&f(&k).t().unwrap()).unwrap();
         for out in [DType::F32, DType::BF16] {
             let got = batched_matmul(&q, &k.t().unwrap(), out)
                 .unwrap()
                 .expect("applies");
-            assert_eq!((got.dims(), got.dtype()), (&[6, 7, 9][..], out));
+            assert_eq!((got.dims(), got.dtype()), (&[6, 40, 9][..], out));
             assert!(
                 rel_err(&got, &want) < 8e-3,
                 "matmul {out:?}: {}",
