@@ -20,6 +20,21 @@ void write_error(char* err, size_t err_len, const char* what) {
     }
 }
 
+// Runs f, turning a oneDNN (or any C++) exception into status 1 and its message in err.
+template <typename F>
+int guarded(char* err, size_t err_len, F&& f) {
+    try {
+        f();
+        return 0;
+    } catch (const std::exception& e) {
+        write_error(err, err_len, e.what());
+        return 1;
+    } catch (...) {
+        write_error(err, err_len, "unknown oneDNN failure");
+        return 1;
+    }
+}
+
 }  // namespace
 
 // x: [m, k] row-major; w: [n, k] row-major (the Hugging Face layout of a linear's weight);
@@ -29,7 +44,7 @@ extern "C" int graspmolmo_onednn_linear(int64_t m, int64_t k, int64_t n, int f32
                                         const void* w, const void* bias, void* y, char* err,
                                         size_t err_len) {
     using dnnl::memory;
-    try {
+    return guarded(err, err_len, [&] {
         dnnl::engine& engine = cpu_engine();
         thread_local dnnl::stream stream(engine);
         const auto dt = f32 != 0 ? memory::data_type::f32 : memory::data_type::bf16;
@@ -54,14 +69,7 @@ extern "C" int graspmolmo_onednn_linear(int64_t m, int64_t k, int64_t n, int f32
             op.execute(stream, {{DNNL_ARG_SRC, x_mem}, {DNNL_ARG_WEIGHTS, w_mem}, {DNNL_ARG_DST, y_mem}});
         }
         stream.wait();
-        return 0;
-    } catch (const std::exception& e) {
-        write_error(err, err_len, e.what());
-        return 1;
-    } catch (...) {
-        write_error(err, err_len, "unknown oneDNN failure");
-        return 1;
-    }
+    });
 }
 
 // c[i] = a[i] b[i] for i < batch, a: [batch, m, k] and b: [batch, k, n] read through their
@@ -73,7 +81,7 @@ extern "C" int graspmolmo_onednn_matmul(int64_t batch, int64_t m, int64_t k, int
                                         const int64_t* b_strides, void* c, int c_f32, char* err,
                                         size_t err_len) {
     using dnnl::memory;
-    try {
+    return guarded(err, err_len, [&] {
         dnnl::engine& engine = cpu_engine();
         thread_local dnnl::stream stream(engine);
         const auto f32 = memory::data_type::f32;
@@ -89,14 +97,7 @@ extern "C" int graspmolmo_onednn_matmul(int64_t batch, int64_t m, int64_t k, int
         memory c_mem(c_md, engine, c);
         op.execute(stream, {{DNNL_ARG_SRC, a_mem}, {DNNL_ARG_WEIGHTS, b_mem}, {DNNL_ARG_DST, c_mem}});
         stream.wait();
-        return 0;
-    } catch (const std::exception& e) {
-        write_error(err, err_len, e.what());
-        return 1;
-    } catch (...) {
-        write_error(err, err_len, "unknown oneDNN failure");
-        return 1;
-    }
+    });
 }
 
 // The implementation oneDNN picks for a bf16 linear of this size (for logs and benchmarks).

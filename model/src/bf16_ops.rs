@@ -279,22 +279,9 @@ kernel! {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
 
-    /// Seeded values in [-scale, scale), in bf16.
     fn values(len: usize, scale: f32, seed: u64) -> Tensor {
-        let mut state = seed | 1;
-        let v: Vec<f32> = (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                scale * (2.0 * ((state >> 11) as f32 / (1u64 << 53) as f32) - 1.0)
-            })
-            .collect();
-        Tensor::from_vec(v, len, &Device::Cpu)
-            .and_then(|t| t.to_dtype(DType::BF16))
-            .expect("cpu tensor")
+        crate::simd::seeded(&[len], scale, seed)
     }
 
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {

@@ -42,6 +42,24 @@ extern "C" {
     fn graspmolmo_onednn_impl(m: i64, k: i64, n: i64, out: *mut c_char, out_len: usize) -> i32;
 }
 
+/// `Ok` for a C call's 0, else its message (from `err`, written by the C side) after `what`.
+fn status(rc: i32, err: &[c_char], what: impl Fn() -> String) -> candle_core::Result<()> {
+    if rc == 0 {
+        return Ok(());
+    }
+    let msg = match CStr::from_bytes_until_nul(bytemuck_chars(err)) {
+        Ok(c) => c.to_string_lossy().into_owned(),
+        Err(_) => "(no message)".into(),
+    };
+    Err(candle_core::Error::Msg(format!("{}: {msg}", what())))
+}
+
+/// A C char buffer as bytes.
+fn bytemuck_chars(err: &[c_char]) -> &[u8] {
+    // SAFETY: c_char and u8 have the same size and alignment; any bit pattern is a valid u8.
+    unsafe { std::slice::from_raw_parts(err.as_ptr().cast(), err.len()) }
+}
+
 /// Whether bf16 linears take oneDNN here: an x86-64 CPU with AVX512-BF16 (AMX CPUs have
 /// it), and `GRASPMOLMO_ONEDNN` not set to `0`.
 pub fn enabled() -> bool {
@@ -194,14 +212,9 @@ fn run(
                 err.len(),
             )
         };
-        if rc == 0 {
-            return Ok(());
-        }
-        // SAFETY: NUL-terminated by the C side's snprintf.
-        let msg = unsafe { CStr::from_ptr(err.as_ptr()) }.to_string_lossy();
-        Err(candle_core::Error::Msg(format!(
-            "oneDNN linear [{m} x {k}] x [{k} x {n}]: {msg}"
-        )))
+        status(rc, &err, || {
+            format!("oneDNN linear [{m} x {k}] x [{k} x {n}]")
+        })
     };
     let storage = if f32 {
         let mut y: Vec<f32> = Vec::with_capacity(len);
@@ -380,14 +393,9 @@ impl CustomOp2 for BatchedMatmul {
                     err.len(),
                 )
             };
-            if rc == 0 {
-                return Ok(());
-            }
-            // SAFETY: NUL-terminated by the C side's snprintf.
-            let msg = unsafe { CStr::from_ptr(err.as_ptr()) }.to_string_lossy();
-            Err(candle_core::Error::Msg(format!(
-                "oneDNN matmul {batch} x [{m} x {k}] x [{k} x {n}]: {msg}"
-            )))
+            status(rc, &err, || {
+                format!("oneDNN matmul {batch} x [{m} x {k}] x [{k} x {n}]")
+            })
         };
         let storage = if self.out_f32 {
             let mut c: Vec<f32> = Vec::with_capacity(len);
@@ -409,22 +417,9 @@ impl CustomOp2 for BatchedMatmul {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
 
     fn seeded(shape: &[usize], seed: u64) -> Tensor {
-        let len = shape.iter().product();
-        let mut state = seed | 1;
-        let v: Vec<f32> = (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                2.0 * ((state >> 11) as f32 / (1u64 << 53) as f32) - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu)
-            .and_then(|t| t.to_dtype(DType::BF16))
-            .expect("cpu tensor")
+        crate::simd::seeded(shape, 1.0, seed)
     }
 
     fn rel_err(a: &Tensor, b: &Tensor) -> f32 {

@@ -122,6 +122,25 @@ macro_rules! kernel {
 }
 pub(crate) use kernel;
 
+/// Seeded values uniform in [-scale, scale) (xorshift), as a bf16 CPU tensor of `shape`: the
+/// inputs of the kernels' unit tests.
+#[cfg(test)]
+pub(crate) fn seeded(shape: &[usize], scale: f32, seed: u64) -> candle_core::Tensor {
+    let len = shape.iter().product();
+    let mut state = seed | 1;
+    let v: Vec<f32> = (0..len)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            scale * (2.0 * ((state >> 11) as f32 / (1u64 << 53) as f32) - 1.0)
+        })
+        .collect();
+    candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
+        .and_then(|t| t.to_dtype(candle_core::DType::BF16))
+        .expect("a CPU tensor of the given shape")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
