@@ -284,20 +284,7 @@ mod tests {
         crate::simd::seeded(&[len], scale, seed)
     }
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        let (a, b) = (
-            a.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
-            b.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
-        );
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
+    use crate::simd::max_abs_diff;
 
     /// The residual add rounds as candle's bf16 add does: bit-identical.
     #[test]

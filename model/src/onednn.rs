@@ -42,6 +42,31 @@ extern "C" {
     fn graspmolmo_onednn_impl(m: i64, k: i64, n: i64, out: *mut c_char, out_len: usize) -> i32;
 }
 
+/// A new f32 (or bf16) buffer of `len` values that `write` fills through the pointer it is
+/// given, without zeroing it first.
+///
+/// # Safety
+/// When `write` returns `Ok`, it must have written all `len` values.
+unsafe fn written_by(
+    len: usize,
+    f32: bool,
+    mut write: impl FnMut(*mut std::ffi::c_void) -> candle_core::Result<()>,
+) -> candle_core::Result<CpuStorage> {
+    Ok(if f32 {
+        let mut v: Vec<f32> = Vec::with_capacity(len);
+        write(v.as_mut_ptr().cast())?;
+        // SAFETY: the caller's contract: `write` filled all `len` values.
+        unsafe { v.set_len(len) };
+        CpuStorage::F32(v)
+    } else {
+        let mut v: Vec<bf16> = Vec::with_capacity(len);
+        write(v.as_mut_ptr().cast())?;
+        // SAFETY: as above.
+        unsafe { v.set_len(len) };
+        CpuStorage::BF16(v)
+    })
+}
+
 /// `Ok` for a C call's 0, else its message (from `err`, written by the C side) after `what`.
 fn status(rc: i32, err: &[c_char], what: impl Fn() -> String) -> candle_core::Result<()> {
     if rc == 0 {
@@ -216,19 +241,8 @@ fn run(
             format!("oneDNN linear [{m} x {k}] x [{k} x {n}]")
         })
     };
-    let storage = if f32 {
-        let mut y: Vec<f32> = Vec::with_capacity(len);
-        call(y.as_mut_ptr().cast())?;
-        // SAFETY: oneDNN has written all m*n outputs (its dst is dense m x n).
-        unsafe { y.set_len(len) };
-        CpuStorage::F32(y)
-    } else {
-        let mut y: Vec<bf16> = Vec::with_capacity(len);
-        call(y.as_mut_ptr().cast())?;
-        // SAFETY: as above.
-        unsafe { y.set_len(len) };
-        CpuStorage::BF16(y)
-    };
+    // SAFETY: on success oneDNN has written all m*n outputs (its dst is dense m x n).
+    let storage = unsafe { written_by(len, f32, call)? };
     let mut dims = x_dims.to_vec();
     if let Some(last) = dims.last_mut() {
         *last = n;
@@ -397,19 +411,8 @@ impl CustomOp2 for BatchedMatmul {
                 format!("oneDNN matmul {batch} x [{m} x {k}] x [{k} x {n}]")
             })
         };
-        let storage = if self.out_f32 {
-            let mut c: Vec<f32> = Vec::with_capacity(len);
-            call(c.as_mut_ptr().cast())?;
-            // SAFETY: on success oneDNN has written all batch*m*n outputs (dense dst).
-            unsafe { c.set_len(len) };
-            CpuStorage::F32(c)
-        } else {
-            let mut c: Vec<bf16> = Vec::with_capacity(len);
-            call(c.as_mut_ptr().cast())?;
-            // SAFETY: as above.
-            unsafe { c.set_len(len) };
-            CpuStorage::BF16(c)
-        };
+        // SAFETY: on success oneDNN has written all batch*m*n outputs (its dst is dense).
+        let storage = unsafe { written_by(len, self.out_f32, call)? };
         Ok((storage, Shape::from((batch, m, n))))
     }
 }
@@ -423,18 +426,8 @@ mod tests {
     }
 
     fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-        let a = a.to_dtype(DType::F32).unwrap().flatten_all().unwrap();
-        let b = b.to_dtype(DType::F32).unwrap().flatten_all().unwrap();
-        let scale: f32 = b.abs().unwrap().max(0).unwrap().to_scalar().unwrap();
-        let diff: f32 = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
-        diff / scale
+        let scale = crate::simd::max_abs_diff(b, &b.zeros_like().unwrap());
+        crate::simd::max_abs_diff(a, b) / scale
     }
 
     /// oneDNN's linear and batched products against candle's f32 products of the same bf16

@@ -141,6 +141,21 @@ pub(crate) fn seeded(shape: &[usize], scale: f32, seed: u64) -> candle_core::Ten
         .expect("a CPU tensor of the given shape")
 }
 
+/// The largest |a - b| of two tensors of one shape, in f32 (kernels' unit tests).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    let f = |t: &candle_core::Tensor| {
+        t.to_dtype(candle_core::DType::F32)
+            .and_then(|t| t.flatten_all())
+            .expect("a CPU tensor")
+    };
+    (f(a) - f(b))
+        .and_then(|d| d.abs())
+        .and_then(|d| d.max(0))
+        .and_then(|d| d.to_scalar::<f32>())
+        .expect("tensors of one shape")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
