@@ -217,7 +217,7 @@ fn run(
     let m = xs.len() / k.max(1);
     let len = m * n;
     let mut err = [0 as c_char; 512];
-    let mut call = |y: *mut std::ffi::c_void| -> candle_core::Result<()> {
+    let call = |y: *mut std::ffi::c_void| -> candle_core::Result<()> {
         if len == 0 {
             return Ok(());
         }
@@ -386,7 +386,7 @@ impl CustomOp2 for BatchedMatmul {
         let (sa, sb) = (strides(l1), strides(l2));
         let len = batch * m * n;
         let mut err = [0 as c_char; 512];
-        let mut call = |c: *mut std::ffi::c_void| {
+        let call = |c: *mut std::ffi::c_void| {
             // SAFETY: `a` and `b` hold every element their strides reach (checked by
             // `strided`), `c` has room for batch*m*n outputs of the requested type, and the
             // C side writes only `c` and `err` (within err's length).
