@@ -226,7 +226,7 @@ kernel! {
     fn quick_gelu_rows(o: &mut [bf16], x: &[bf16]) {
         // Rounded after each step as candle's composed bf16 ops round (`x * 1.702` with the
         // constant in bf16, then `1 / (exp(-t) + 1)`, then the product), so that the fused
-        // kernel gives the composed ops' results.
+        // kernel gives the composed ops' results up to `exp`'s last bits.
         let c = f32_of(bf16_of(1.702));
         for (o, &x) in o.iter_mut().zip(x) {
             let x = f32_of(x);

@@ -1,6 +1,6 @@
-//! oneDNN's bf16 matmul (Debian `libdnnl-dev`; feature `onednn`) for linears and attention, for
-//! inference only: gradients keep candle's ops. `GRASPMOLMO_ONEDNN=0` turns it off (to compare
-//! against candle in one binary).
+//! oneDNN's matmul (bf16 and f32; Debian `libdnnl-dev`; feature `onednn`) for linears and
+//! attention, for inference only: gradients keep candle's ops. `GRASPMOLMO_ONEDNN=0` turns it off
+//! (to compare against candle in one binary).
 
 use std::ffi::{c_char, CStr};
 use std::sync::OnceLock;
@@ -85,8 +85,8 @@ fn bytemuck_chars(err: &[c_char]) -> &[u8] {
     unsafe { std::slice::from_raw_parts(err.as_ptr().cast(), err.len()) }
 }
 
-/// Whether bf16 linears take oneDNN here: an x86-64 CPU with AVX512-BF16 (AMX CPUs have
-/// it), and `GRASPMOLMO_ONEDNN` not set to `0`.
+/// Whether linears and batched products take oneDNN here: an x86-64 CPU with AVX512-BF16 (AMX
+/// CPUs have it), and `GRASPMOLMO_ONEDNN` not set to `0`.
 pub fn enabled() -> bool {
     static ON: OnceLock<bool> = OnceLock::new();
     *ON.get_or_init(|| {
@@ -96,7 +96,7 @@ pub fn enabled() -> bool {
         #[cfg(not(target_arch = "x86_64"))]
         let cpu = false;
         let on = wanted && cpu;
-        tracing::debug!(on, wanted, cpu, "oneDNN bf16 linears");
+        tracing::debug!(on, wanted, cpu, "oneDNN products");
         on
     })
 }
