@@ -8,8 +8,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor
 use half::bf16;
 use rayon::prelude::*;
 
-use crate::dense::batched_matmul;
-use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map};
+use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel};
 
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
 
@@ -24,66 +23,6 @@ fn data<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'
     match (s, l.contiguous_offsets()) {
         (CpuStorage::BF16(v), Some((a, b))) => Ok(&v[a..b]),
         _ => candle_core::bail!("{what} must be a contiguous bf16 tensor"),
-    }
-}
-
-/// Attention of bf16 heads `q` [N, H, Lq, D], `k` and `v` [N, H, Lk, D] (already expanded to
-/// H heads) through oneDNN: scores in f32, `mask` (broadcast over [N, H], e.g. causal 0/-inf)
-/// added to them, the softmax rounded to bf16 and multiplied by `v`. `None` where oneDNN does
-/// not apply, for the caller's own path.
-pub(crate) fn attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    mask: Option<&Tensor>,
-) -> candle_core::Result<Option<Tensor>> {
-    if !applies(q) {
-        return Ok(None);
-    }
-    let (n, h, lq, d) = q.dims4()?;
-    let lk = k.dim(2)?;
-    let q3 = (q.reshape((n * h, lq, d))? * scale)?;
-    let k3 = k.reshape((n * h, lk, d))?;
-    let Some(scores) = batched_matmul(&q3, &k3.t()?, DType::F32)? else {
-        return Ok(None);
-    };
-    let scores = match mask {
-        Some(m) => scores
-            .reshape((n, h, lq, lk))?
-            .broadcast_add(m)?
-            .reshape((n * h, lq, lk))?,
-        None => scores,
-    };
-    let probs = scores.apply_op1_no_bwd(&SoftmaxToBf16)?;
-    let v3 = v.reshape((n * h, lk, d))?;
-    batched_matmul(&probs, &v3, DType::BF16)?
-        .map(|o| o.reshape((n, h, lq, d)))
-        .transpose()
-}
-
-/// Softmax over the last axis of contiguous f32 rows, written as bf16.
-struct SoftmaxToBf16;
-
-impl CustomOp1 for SoftmaxToBf16 {
-    fn name(&self) -> &'static str {
-        "softmax-to-bf16"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> OpResult {
-        let x = crate::ops::contiguous_f32(s, l, "softmax input")?;
-        let d = l.dims().last().copied().unwrap_or(1).max(1);
-        let mut out = vec![bf16::ZERO; x.len()];
-        // Rows in tasks of 32, each with one f32 row of exponentials (computed once).
-        out.par_chunks_mut(d * 32)
-            .zip(x.par_chunks(d * 32))
-            .for_each(|(o, x)| {
-                let mut exps = vec![0f32; d];
-                for (o, x) in o.chunks_mut(d).zip(x.chunks(d)) {
-                    softmax_row(o, x, &mut exps);
-                }
-            });
-        Ok((CpuStorage::BF16(out), l.shape().clone()))
     }
 }
 
@@ -258,20 +197,6 @@ kernel! {
         for ((o, &x), &w) in o.iter_mut().zip(x).zip(w) {
             let normed = f32_of(bf16_of(f32_of(x) / denom));
             *o = bf16_of(normed * f32_of(w));
-        }
-    }
-}
-
-kernel! {
-    /// Softmax of one f32 row, written as bf16.
-    fn softmax_row(o: &mut [bf16], x: &[f32], exps: &mut [f32]) {
-        let m = max(x);
-        for (e, &v) in exps.iter_mut().zip(x) {
-            *e = exp(v - m);
-        }
-        let inv = 1.0 / sum_map(exps, |v| v);
-        for (o, &e) in o.iter_mut().zip(exps.iter()) {
-            *o = bf16_of(e * inv);
         }
     }
 }

@@ -5,6 +5,7 @@
 //! No file formats or CLI here: weights come through a candle `VarBuilder` (see `graspmolmo-weights`).
 
 mod alloc;
+mod attention;
 mod bf16_ops;
 pub mod contact_graspnet;
 mod dense;

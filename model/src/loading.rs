@@ -8,7 +8,9 @@ use std::sync::Arc;
 
 use candle_core::quantized::{GgmlDType, QTensor};
 use candle_core::{DType, Device};
-use graspmolmo_weights::gguf::{GgufCheckpoint, QUANTIZATION_KEY, QUANTIZED_FILE};
+use graspmolmo_weights::gguf::{
+    write_streaming, GgufCheckpoint, GgufEntry, QUANTIZATION_KEY, QUANTIZED_FILE,
+};
 use graspmolmo_weights::{Checkpoint, ShapeRecorder, TensorSpec, WeightsError};
 
 use crate::contact_graspnet::is_unused_tensor;
@@ -107,43 +109,59 @@ impl Molmo {
     }
 }
 
-/// The tensors of a quantized copy of the dense model in `dir`, in the model's request order:
-/// decoder matrices in `q`'s block formats, everything else in its stored float dtype.
-pub fn quantize_dir(dir: &Path, q: Quantization) -> Result<Vec<(String, Arc<QTensor>)>> {
+/// Writes a quantized copy of the dense model in `dir` as the GGUF file `out` (atomically), one
+/// tensor at a time: each is read, converted, written and dropped before the next, so memory
+/// holds one tensor, not the model. Decoder matrices take `q`'s block formats (the rule the
+/// decoder applies when it quantizes while loading), the other tensors keep their stored float
+/// dtype. `progress(done, total)` after each tensor; returns the tensor count per block type.
+pub fn quantize_dir(
+    dir: &Path,
+    q: Quantization,
+    out: &Path,
+    metadata: &[(&str, String)],
+    mut progress: impl FnMut(usize, usize),
+) -> Result<BTreeMap<String, usize>> {
     let cfg = Config::from_file(dir.join("config.json"))?;
-    let format = WeightFormat {
-        dtype: DType::F32,
-        quantization: Some(q),
-    };
-    let mut blocks: HashMap<String, Arc<QTensor>> =
-        Molmo::from_checkpoint(&cfg, Checkpoint::open(dir)?, format, &Device::Cpu)?
-            .quantized_tensors()
-            .into_iter()
-            .collect();
+    let expected = expected_tensors(&cfg)?;
     let ckpt = Checkpoint::open(dir)?;
-    let mut out = Vec::new();
-    for spec in expected_tensors(&cfg)? {
-        let qt = match blocks.remove(&spec.name) {
-            Some(q) => q,
-            None => {
-                let stored = ckpt.entry(&spec.name).map_or(DType::F32, |e| e.dtype);
-                let (dtype, block) = match stored {
-                    DType::BF16 => (DType::BF16, GgmlDType::BF16),
-                    DType::F16 => (DType::F16, GgmlDType::F16),
-                    _ => (DType::F32, GgmlDType::F32),
-                };
-                let t = ckpt.load(&spec.name, dtype, &Device::Cpu)?;
-                Arc::new(
-                    QTensor::quantize(&t, block).map_err(|source| WeightsError::Tensor {
-                        name: spec.name.clone(),
-                        source,
-                    })?,
-                )
-            }
-        };
-        out.push((spec.name, qt));
+    ckpt.validate(&expected)?;
+    let recorder = ShapeRecorder::new();
+    let tree = Molmo::new(&cfg, recorder.var_builder(DType::F32, &Device::Cpu))?;
+    let plan: HashMap<&str, GgmlDType> = tree.projections().filter_map(|p| p.planned(q)).collect();
+    let entries: Vec<GgufEntry> = expected
+        .iter()
+        .map(|spec| GgufEntry {
+            name: spec.name.clone(),
+            shape: spec.shape.clone(),
+            dtype: plan.get(spec.name.as_str()).copied().unwrap_or_else(|| {
+                match ckpt.entry(&spec.name).map(|e| e.dtype) {
+                    Some(DType::BF16) => GgmlDType::BF16,
+                    Some(DType::F16) => GgmlDType::F16,
+                    _ => GgmlDType::F32,
+                }
+            }),
+        })
+        .collect();
+    let mut counts = BTreeMap::new();
+    for e in &entries {
+        *counts.entry(format!("{:?}", e.dtype)).or_default() += 1;
     }
-    Ok(out)
+    write_streaming(out, metadata, &entries, |i| {
+        let e = &entries[i];
+        let dtype = match e.dtype {
+            GgmlDType::BF16 => DType::BF16,
+            GgmlDType::F16 => DType::F16,
+            _ => DType::F32,
+        };
+        let t = ckpt.load(&e.name, dtype, &Device::Cpu)?;
+        let qt = QTensor::quantize(&t, e.dtype).map_err(|source| WeightsError::Tensor {
+            name: e.name.clone(),
+            source,
+        })?;
+        progress(i + 1, entries.len());
+        Ok(Arc::new(qt))
+    })?;
+    Ok(counts)
 }
 
 /// Every tensor the Contact-GraspNet tree asks for, without allocating weights.

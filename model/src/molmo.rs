@@ -8,11 +8,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use candle_core::{DType, Device, IndexOp, Module, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::attention::{attention, Causal};
 use crate::bf16_ops;
 use crate::dense::{dense, dense_no_bias, Dense};
 use serde::Deserialize;
 
-use crate::ops::{differentiable, quick_gelu, softmax_last};
+use crate::ops::{differentiable, quick_gelu};
 use crate::quantized::{DecoderWeights, Proj, Quantization, WeightFormat};
 use crate::{ModelError, Result};
 
@@ -381,7 +382,6 @@ impl VitAttention {
 
     /// `q_in` [N, Lq, C], `kv_in` [N, Lk, C] -> [N, Lq, out_dim].
     fn forward(&self, q_in: &Tensor, kv_in: &Tensor) -> candle_core::Result<Tensor> {
-        let dtype = q_in.dtype();
         let (n, lq, _) = q_in.dims3()?;
         let lk = kv_in.dim(1)?;
         let split = |x: Tensor, h: usize, l: usize| -> candle_core::Result<Tensor> {
@@ -399,43 +399,8 @@ impl VitAttention {
             out.transpose(1, 2)?
                 .reshape((n, lq, self.heads * self.head_dim))
         };
-        if let Some(out) = bf16_ops::attention(&q, &k, &v, scale, None)? {
-            return self.wo.forward(&heads_out(out)?);
-        }
-        // Elsewhere the scores and softmax in f32 whatever the weights' dtype.
-        let (q, k, v) = (
-            q.to_dtype(DType::F32)?,
-            k.to_dtype(DType::F32)?,
-            v.to_dtype(DType::F32)?,
-        );
-        let q = (q * scale)?;
-        // One crop at a time when the score matrix is large: the scores of a crop stay in cache.
-        let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle_core::Result<Tensor> {
-            let (n, h, l, d) = q.dims4()?;
-            let lk = k.dim(2)?;
-            let (q, k, v) = (
-                q.reshape((n * h, l, d))?,
-                k.reshape((n * h, lk, d))?,
-                v.reshape((n * h, lk, d))?,
-            );
-            let scores = crate::dense::matmul(&q, &k.t()?)?;
-            crate::dense::matmul(&softmax_last(&scores)?, &v)?.reshape((n, h, l, d))
-        };
-        let out = if n > 1 && lq * lk >= 1 << 16 {
-            let parts = (0..n)
-                .map(|i| {
-                    attend(
-                        &q.narrow(0, i, 1)?,
-                        &k.narrow(0, i, 1)?,
-                        &v.narrow(0, i, 1)?,
-                    )
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            Tensor::cat(&parts, 0)?
-        } else {
-            attend(&q, &k, &v)?
-        };
-        self.wo.forward(&heads_out(out.to_dtype(dtype)?)?)
+        let out = attention(&q, &k, &v, scale, None, true)?;
+        self.wo.forward(&heads_out(out)?)
     }
 }
 
@@ -836,45 +801,12 @@ impl DecoderBlock {
             None => (k, v),
         };
         *cache = Some((k.clone(), v.clone()));
-        let lk = k.dim(2)?;
         let rep = nh / nkv;
         // GQA without copying K/V: the `rep` query heads of a group attend as one longer query.
         let q = q.reshape((b, nkv, rep * l, hd))?;
         let scale = 1.0 / (hd as f64).sqrt();
-        // Causal mask over the `rep * l` query rows of a group (f32: added where the softmax
-        // computes; adding 0 or -inf is exact, so half-precision scores give the same result).
-        let mask = (l > 1)
-            .then(|| {
-                let row = |i: usize| {
-                    (0..lk).map(move |j| {
-                        if j > start + i {
-                            f32::NEG_INFINITY
-                        } else {
-                            0.0
-                        }
-                    })
-                };
-                let mask: Vec<f32> = (0..rep * l).flat_map(|r| row(r % l)).collect();
-                Tensor::from_vec(mask, (rep * l, lk), x.device())
-            })
-            .transpose()?;
-        let out = match bf16_ops::attention(&q, &k, &v, scale, mask.as_ref())? {
-            Some(out) => out,
-            None => {
-                let (q, k3, v3) = (
-                    (q * scale)?.reshape((b * nkv, rep * l, hd))?,
-                    k.reshape((b * nkv, lk, hd))?,
-                    v.reshape((b * nkv, lk, hd))?,
-                );
-                let mut att = crate::dense::matmul(&q, &k3.t()?)?.reshape((b, nkv, rep * l, lk))?;
-                let att_dtype = att.dtype();
-                if let Some(mask) = &mask {
-                    att = att.to_dtype(DType::F32)?.broadcast_add(mask)?;
-                }
-                let att = softmax_last(&att)?.to_dtype(att_dtype)?;
-                crate::dense::matmul(&att.reshape((b * nkv, rep * l, lk))?, &v3)?
-            }
-        };
+        let causal = (l > 1).then_some(Causal { start, len: l });
+        let out = attention(&q, &k, &v, scale, causal, false)?;
         let out = out
             .reshape((b, nh, l, hd))?
             .transpose(1, 2)?
@@ -983,14 +915,20 @@ impl Molmo {
         }
     }
 
-    /// Every block-quantized matrix with its full tensor name (blocks, then the LM head).
-    pub fn quantized_tensors(
-        &self,
-    ) -> Vec<(String, std::sync::Arc<candle_core::quantized::QTensor>)> {
+    /// The decoder's projections that a quantization may hold in blocks (each block's four,
+    /// then the LM head).
+    pub(crate) fn projections(&self) -> impl Iterator<Item = &Proj> {
         self.blocks
             .iter()
             .flat_map(|b| [&b.att_proj, &b.attn_out, &b.ff_proj, &b.ff_out])
             .chain([&self.lm_head])
+    }
+
+    /// Every block-quantized matrix with its full tensor name (blocks, then the LM head).
+    pub fn quantized_tensors(
+        &self,
+    ) -> Vec<(String, std::sync::Arc<candle_core::quantized::QTensor>)> {
+        self.projections()
             .filter_map(|p| p.qtensor())
             .map(|(name, q)| (name.to_string(), q.clone()))
             .collect()
@@ -1216,7 +1154,7 @@ impl Molmo {
     /// an error for a quantized head, which cannot be trained.
     pub fn lm_head_weight(&self) -> Result<&Tensor> {
         match &self.lm_head {
-            Proj::Dense(l) => Ok(l.weight()),
+            Proj::Dense { dense, .. } => Ok(dense.weight()),
             Proj::Quantized { .. } => Err(ModelError::Unsupported {
                 field: "lm_head",
                 value: self.weight_format().name(),

@@ -77,6 +77,22 @@ impl From<DType> for WeightFormat {
 }
 
 impl WeightFormat {
+    /// The format [`WeightFormat::name`] calls `s`; `None` for another name.
+    pub fn parse(s: &str) -> Option<Self> {
+        let dtype = match s {
+            "f32" => DType::F32,
+            "bf16" => DType::BF16,
+            "f16" => DType::F16,
+            _ => {
+                return Quantization::parse(s).map(|q| Self {
+                    dtype: DType::F32,
+                    quantization: Some(q),
+                })
+            }
+        };
+        Some(dtype.into())
+    }
+
     /// `f32`, `bf16`, `f16`, or `q8`/`q4` (quantized decoder, the rest in f32).
     pub fn name(&self) -> String {
         match self.quantization {
@@ -120,7 +136,12 @@ pub const DEQUANTIZE_ROWS: usize = 32;
 /// `x W^T (+ b)` with a dense or a block-quantized `W` (kept with its full tensor name).
 #[derive(Debug, Clone)]
 pub(crate) enum Proj {
-    Dense(Dense),
+    Dense {
+        name: String,
+        /// True for the LM head (its block format differs, [`Quantization::block_type`]).
+        head: bool,
+        dense: Dense,
+    },
     Quantized {
         name: String,
         w: Arc<QTensor>,
@@ -161,7 +182,11 @@ impl Proj {
                 w,
                 bias: b()?,
             },
-            None => Proj::Dense(Dense::new(vb.get((out_dim, in_dim), "weight")?, b()?)),
+            None => Proj::Dense {
+                name,
+                head,
+                dense: Dense::new(vb.get((out_dim, in_dim), "weight")?, b()?),
+            },
         })
     }
 
@@ -169,7 +194,19 @@ impl Proj {
     pub(crate) fn qtensor(&self) -> Option<(&str, &Arc<QTensor>)> {
         match self {
             Proj::Quantized { name, w, .. } => Some((name, w)),
-            Proj::Dense(_) => None,
+            Proj::Dense { .. } => None,
+        }
+    }
+
+    /// The block format `q` gives this dense projection's matrix, with its full tensor name
+    /// (`None` when quantized already, or when `q` leaves it dense): the rule `new` applies.
+    pub(crate) fn planned(&self, q: Quantization) -> Option<(&str, GgmlDType)> {
+        match self {
+            Proj::Dense { name, head, dense } => {
+                let k = dense.weight().dims().last().copied()?;
+                q.block_type(k, *head).map(|t| (name.as_str(), t))
+            }
+            Proj::Quantized { .. } => None,
         }
     }
 }
@@ -177,7 +214,7 @@ impl Proj {
 impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
-            Proj::Dense(l) => l.forward(x),
+            Proj::Dense { dense, .. } => dense.forward(x),
             Proj::Quantized { w, mm, bias, .. } => {
                 let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
                 if rows >= DEQUANTIZE_ROWS && x.device().is_cpu() {

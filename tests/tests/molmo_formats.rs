@@ -220,3 +220,81 @@ fn image_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
         }
     }
 }
+
+/// `quantize` (one tensor at a time into a GGUF file) writes exactly the blocks that quantizing
+/// while loading holds, the other tensors in their stored dtype, and the file loads to the same
+/// logits.
+#[test]
+fn streamed_quantize_writes_the_blocks_of_quantize_on_load() {
+    use graspmolmo_weights::gguf::{GgufCheckpoint, QUANTIZATION_KEY};
+    let dir = std::env::temp_dir().join(format!("quantize-stream-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let refs = load("molmo-tiny/text_prompt_outputs.safetensors");
+    let ids = u32s(&refs["input_ids"]);
+    for q in [Quantization::Q8, Quantization::Q4] {
+        let path = dir.join(format!("{q}.gguf"));
+        let mut calls = 0;
+        let meta = [(QUANTIZATION_KEY, q.name().to_string())];
+        let counts = graspmolmo_model::loading::quantize_dir(
+            &fixture("molmo-tiny"),
+            q,
+            &path,
+            &meta,
+            |_, _| calls += 1,
+        )
+        .unwrap();
+        let on_load = Molmo::from_dir(
+            fixture("molmo-tiny"),
+            WeightFormat {
+                dtype: DType::F32,
+                quantization: Some(q),
+            },
+            &Device::Cpu,
+        )
+        .unwrap();
+        let blocks = on_load.quantized_tensors();
+        assert!(
+            !blocks.is_empty(),
+            "{q}: the fixture has quantizable matrices"
+        );
+        let g = GgufCheckpoint::open(&path).unwrap();
+        assert_eq!(calls, g.shapes().len(), "{q}: progress after every tensor");
+        let stored = g.load(DType::F32, &Device::Cpu).unwrap();
+        assert_eq!(
+            stored.blocks.len(),
+            blocks.len(),
+            "{q}: block-quantized tensors"
+        );
+        assert_eq!(counts.values().sum::<usize>(), g.shapes().len());
+        for (name, t) in &blocks {
+            let s = &stored.blocks[name];
+            assert_eq!(s.dtype(), t.dtype(), "{q}: {name}");
+            assert_eq!(s.data().unwrap(), t.data().unwrap(), "{q}: {name} bytes");
+        }
+        // The folder form loads and gives the logits of quantizing while loading.
+        let folder = dir.join(q.name());
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::copy(
+            fixture("molmo-tiny").join("config.json"),
+            folder.join("config.json"),
+        )
+        .unwrap();
+        std::fs::rename(&path, folder.join("model.gguf")).unwrap();
+        let from_file = Molmo::from_dir(&folder, DType::F32, &Device::Cpu).unwrap();
+        let logits = |m: &Molmo| {
+            let x = m.embed(std::slice::from_ref(&ids)).unwrap();
+            let (h, _) = m.decode_hidden(x, &mut m.new_cache(), false).unwrap();
+            m.logits(&h).unwrap()
+        };
+        let d = (logits(&from_file) - logits(&on_load))
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0, "{q}: logits of the file against quantize-on-load");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

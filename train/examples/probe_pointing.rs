@@ -7,14 +7,15 @@
 //! hardly varies (its standard deviation a small fraction of its mean's norm).
 //!
 //!   cargo run --release -p graspmolmo-train --example probe_pointing -- CHECKPOINT [scenes] [WxH]
-//!       [--shapes MIN-MAX] [--background R,G,B] [--only "red circle"] [--eval N]
+//!       [--shapes MIN-MAX] [--background R,G,B] [--only "red circle"] [--eval N] [--dtype F,..]
 //!
 //! `--only` keeps the scenes that ask for that shape (as `same_prompt` trains); `--eval N` also
-//! prints the greedy answers' held-out point accuracy on N such scenes and the chance level.
+//! prints the greedy answers' held-out point accuracy on N such scenes and the chance level, for
+//! each weight format of `--dtype f32,bf16,q8,q4` (default f32; `scenes` 0 skips the probe).
 
 use anyhow::Context;
 use candle_core::{DType, Device, IndexOp, Tensor, D};
-use graspmolmo_model::Molmo;
+use graspmolmo_model::{Molmo, WeightFormat};
 use graspmolmo_train::batch::{tokenize_with, TrainExample};
 use graspmolmo_train::data::Dataset;
 use graspmolmo_train::run::evaluate_pointing_scenes;
@@ -82,10 +83,11 @@ fn norm(t: &Tensor) -> anyhow::Result<f64> {
 
 fn main() -> anyhow::Result<()> {
     let usage =
-        "usage: probe_pointing CHECKPOINT [scenes] [WxH] [--shapes MIN-MAX] [--background R,G,B] [--only NAME] [--eval N]";
+        "usage: probe_pointing CHECKPOINT [scenes] [WxH] [--shapes MIN-MAX] [--background R,G,B] [--only NAME] [--eval N] [--dtype f32,bf16,q8,q4]";
     let mut positional = vec![];
     let (mut shapes, mut background) = (DEFAULT_SHAPES, None);
     let (mut only, mut eval) = (None::<String>, 0usize);
+    let mut formats = vec![WeightFormat::from(DType::F32)];
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -109,6 +111,17 @@ fn main() -> anyhow::Result<()> {
             }
             "--only" => only = Some(args.next().context(usage)?),
             "--eval" => eval = args.next().context(usage)?.parse().context("--eval N")?,
+            "--dtype" => {
+                formats = args
+                    .next()
+                    .context(usage)?
+                    .split(',')
+                    .map(|f| {
+                        WeightFormat::parse(f)
+                            .with_context(|| format!("--dtype {f}: not f32, bf16, f16, q8 or q4"))
+                    })
+                    .collect::<anyhow::Result<_>>()?;
+            }
             _ => positional.push(a),
         }
     }
@@ -122,7 +135,6 @@ fn main() -> anyhow::Result<()> {
         None => (64, 48),
     };
     let dev = Device::Cpu;
-    let m = Molmo::from_dir(dir, DType::F32, &dev)?;
     let p = graspmolmo_data::Processor::from_dir(dir)?;
     let set = SyntheticPointing::new("probe", 999, usize::MAX, w, h)
         .with_shapes(shapes.0, shapes.1)
@@ -136,16 +148,53 @@ fn main() -> anyhow::Result<()> {
         })
         .take(n.max(eval) + 1)
         .collect();
+    if n > 0 {
+        probe(
+            &Molmo::from_dir(dir, formats[0], &dev)?,
+            &p,
+            &set,
+            &scenes[..=n],
+            &dev,
+        )?;
+    }
+    if eval > 0 {
+        let held_out = &scenes[..eval];
+        let chance = held_out.iter().map(|&i| set.target_share(i)).sum::<f64>() / eval as f64;
+        for &format in &formats {
+            let m = Molmo::from_dir(dir, format, &dev)
+                .with_context(|| format!("loading {dir} as {}", format.name()))?;
+            let acc = evaluate_pointing_scenes(&m, &p, &set, held_out, &dev)?;
+            println!(
+                "held-out point accuracy ({}, greedy, {eval} scenes): {:.1}% (chance {:.1}%)",
+                format.name(),
+                100.0 * acc,
+                100.0 * chance
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Digit CE with own and swapped images, feature norms and hidden-state spread over `scenes`
+/// (each scene's image swapped with the next one's; the last only lends its image).
+fn probe(
+    m: &Molmo,
+    p: &graspmolmo_data::Processor,
+    set: &SyntheticPointing,
+    scenes: &[usize],
+    dev: &Device,
+) -> anyhow::Result<()> {
+    let n = scenes.len() - 1;
     let (mut own, mut swapped, mut other) = ([0.0; 6], [0.0; 6], 0.0);
     let (mut img_norm, mut emb_norm) = (0.0, 0.0);
     let mut hidden = vec![];
     for i in 0..n {
-        let ex = tokenize_with(&p, &set.get(scenes[i])?, 0, false, &dev)?;
-        let next = tokenize_with(&p, &set.get(scenes[i + 1])?, 0, false, &dev)?;
+        let ex = tokenize_with(p, &set.get(scenes[i])?, 0, false, dev)?;
+        let next = tokenize_with(p, &set.get(scenes[i + 1])?, 0, false, dev)?;
         let mut mixed = ex.clone();
         (mixed.images, mixed.image_masks) = (next.images, next.image_masks);
-        let a = target_ce(&m, &ex, &p.tokenizer)?;
-        let b = target_ce(&m, &mixed, &p.tokenizer)?;
+        let a = target_ce(m, &ex, &p.tokenizer)?;
+        let b = target_ce(m, &mixed, &p.tokenizer)?;
         for (k, (x, y)) in a.digits.iter().zip(&b.digits).enumerate() {
             own[k] += x;
             swapped[k] += y;
@@ -172,7 +221,7 @@ fn main() -> anyhow::Result<()> {
         emb_norm / k
     );
     // Spread of the hidden state that predicts the first x digit, across scenes.
-    let hs = Tensor::new(hidden, &dev)?; // [n, hidden]
+    let hs = Tensor::new(hidden, dev)?; // [n, hidden]
     let mean = hs.mean_keepdim(0)?;
     let spread = (hs
         .broadcast_sub(&mean)?
@@ -187,15 +236,5 @@ fn main() -> anyhow::Result<()> {
         spread,
         100.0 * spread / norm(&mean)?.max(1e-12)
     );
-    if eval > 0 {
-        let held_out = &scenes[..eval];
-        let acc = evaluate_pointing_scenes(&m, &p, &set, held_out, &dev)?;
-        let chance = held_out.iter().map(|&i| set.target_share(i)).sum::<f64>() / eval as f64;
-        println!(
-            "held-out point accuracy (greedy, {eval} scenes): {:.1}% (chance {:.1}%)",
-            100.0 * acc,
-            100.0 * chance
-        );
-    }
     Ok(())
 }

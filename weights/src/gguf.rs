@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufReader, BufWriter};
+use std::io::{BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -160,11 +160,86 @@ pub struct QuantizedTensors {
     pub dense: HashMap<String, Tensor>,
 }
 
+/// A tensor's entry in a GGUF header: name, shape and block type, known before its data.
+#[derive(Debug, Clone)]
+pub struct GgufEntry {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub dtype: GgmlDType,
+}
+
+impl GgufEntry {
+    /// Bytes of the tensor's data (whole blocks; an error if the row length does not divide).
+    fn bytes(&self, path: &Path) -> Result<usize> {
+        let elems: usize = self.shape.iter().product();
+        let block = self.dtype.block_size();
+        if !elems.is_multiple_of(block) {
+            return Err(bad(
+                path,
+                format!(
+                    "tensor {}: {elems} values are not whole {:?} blocks of {block}",
+                    self.name, self.dtype
+                ),
+            ));
+        }
+        Ok(elems / block * self.dtype.type_size())
+    }
+}
+
+/// ggml's type id of a block type (candle keeps its table private; these are ggml.h's).
+fn type_id(t: GgmlDType) -> u32 {
+    match t {
+        GgmlDType::F32 => 0,
+        GgmlDType::F16 => 1,
+        GgmlDType::Q4_0 => 2,
+        GgmlDType::Q4_1 => 3,
+        GgmlDType::Q5_0 => 6,
+        GgmlDType::Q5_1 => 7,
+        GgmlDType::Q8_0 => 8,
+        GgmlDType::Q8_1 => 9,
+        GgmlDType::Q2K => 10,
+        GgmlDType::Q3K => 11,
+        GgmlDType::Q4K => 12,
+        GgmlDType::Q5K => 13,
+        GgmlDType::Q6K => 14,
+        GgmlDType::Q8K => 15,
+        GgmlDType::BF16 => 30,
+    }
+}
+
+/// GGUF aligns the data section and each tensor to this many bytes (candle's and llama.cpp's
+/// default).
+const ALIGNMENT: usize = 32;
+
+fn padding(len: usize) -> usize {
+    (ALIGNMENT - len % ALIGNMENT) % ALIGNMENT
+}
+
 /// Writes `tensors` (in this order) and string `metadata` to `path` atomically.
 pub fn write(
     path: &Path,
     metadata: &[(&str, String)],
     tensors: &[(String, Arc<QTensor>)],
+) -> Result<()> {
+    let entries: Vec<GgufEntry> = tensors
+        .iter()
+        .map(|(name, t)| GgufEntry {
+            name: name.clone(),
+            shape: t.shape().dims().to_vec(),
+            dtype: t.dtype(),
+        })
+        .collect();
+    write_streaming(path, metadata, &entries, |i| Ok(tensors[i].1.clone()))
+}
+
+/// Writes a GGUF file (version 2, the layout of candle's writer) whose header lists `entries`,
+/// asking `produce(i)` for entry `i`'s tensor only when its data is written: one tensor in
+/// memory at a time. Atomic: a temp file beside `path`, renamed when complete.
+pub fn write_streaming(
+    path: &Path,
+    metadata: &[(&str, String)],
+    entries: &[GgufEntry],
+    mut produce: impl FnMut(usize) -> Result<Arc<QTensor>>,
 ) -> Result<()> {
     let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
         path: path.to_path_buf(),
@@ -175,18 +250,66 @@ pub fn write(
             path: tmp.clone(),
             source,
         };
-        let file = File::create(&tmp).map_err(io)?;
-        let mut w = BufWriter::new(file);
-        let values: Vec<(&str, gguf_file::Value)> = metadata
-            .iter()
-            .map(|(k, v)| (*k, gguf_file::Value::String(v.clone())))
-            .collect();
-        let meta: Vec<(&str, &gguf_file::Value)> = values.iter().map(|(k, v)| (*k, v)).collect();
-        let refs: Vec<(&str, &QTensor)> = tensors
-            .iter()
-            .map(|(n, t)| (n.as_str(), t.as_ref()))
-            .collect();
-        gguf_file::write(&mut w, &meta, &refs).map_err(|e| bad(&tmp, e.to_string()))?;
+        let mut w = BufWriter::new(File::create(&tmp).map_err(io)?);
+        let mut header = Vec::new();
+        let string = |out: &mut Vec<u8>, s: &str| {
+            out.extend((s.len() as u64).to_le_bytes());
+            out.extend(s.as_bytes());
+        };
+        header.extend(0x4655_4747u32.to_le_bytes());
+        header.extend(2u32.to_le_bytes());
+        header.extend((entries.len() as u64).to_le_bytes());
+        header.extend((metadata.len() as u64).to_le_bytes());
+        for (key, value) in metadata {
+            string(&mut header, key);
+            header.extend(8u32.to_le_bytes()); // value type: string
+            string(&mut header, value);
+        }
+        let mut sizes = Vec::with_capacity(entries.len());
+        let mut offset = 0usize;
+        for e in entries {
+            string(&mut header, &e.name);
+            header.extend((e.shape.len() as u32).to_le_bytes());
+            for &d in e.shape.iter().rev() {
+                header.extend((d as u64).to_le_bytes());
+            }
+            header.extend(type_id(e.dtype).to_le_bytes());
+            header.extend((offset as u64).to_le_bytes());
+            let size = e.bytes(&tmp)?;
+            sizes.push(size);
+            offset += size + padding(size);
+        }
+        header.resize(header.len() + padding(header.len()), 0);
+        w.write_all(&header).map_err(io)?;
+        for (i, (e, &size)) in entries.iter().zip(&sizes).enumerate() {
+            let t = produce(i)?;
+            if t.dtype() != e.dtype || t.shape().dims() != e.shape.as_slice() {
+                return Err(bad(
+                    &tmp,
+                    format!(
+                        "tensor {}: produced {:?} {:?}, the header says {:?} {:?}",
+                        e.name,
+                        t.dtype(),
+                        t.shape().dims(),
+                        e.dtype,
+                        e.shape
+                    ),
+                ));
+            }
+            let data = t.data().map_err(|source| WeightsError::Tensor {
+                name: e.name.clone(),
+                source,
+            })?;
+            if data.len() != size {
+                return Err(bad(
+                    &tmp,
+                    format!("tensor {}: {} bytes, expected {size}", e.name, data.len()),
+                ));
+            }
+            w.write_all(&data).map_err(io)?;
+            w.write_all(&[0u8; ALIGNMENT][..padding(size)])
+                .map_err(io)?;
+        }
         let file = w.into_inner().map_err(|e| io(e.into_error()))?;
         file.sync_all().map_err(io)?;
         drop(file);
@@ -199,4 +322,85 @@ pub fn write(
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Our streaming writer gives the bytes of candle's writer, which candle reads back.
+    #[test]
+    fn streaming_writer_matches_candles_writer() {
+        let dir = std::env::temp_dir().join(format!("gguf-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let dev = Device::Cpu;
+        let values: Vec<f32> = (0..64 * 96)
+            .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let t = Tensor::from_vec(values, (64, 96), &dev).unwrap();
+        let tensors: Vec<(String, Arc<QTensor>)> = [
+            ("a.weight", GgmlDType::Q8_0),
+            ("b.weight", GgmlDType::Q4_0),
+            ("c", GgmlDType::F32),
+            ("d", GgmlDType::BF16),
+        ]
+        .into_iter()
+        .map(|(n, ty)| {
+            let src = if ty == GgmlDType::BF16 {
+                t.to_dtype(DType::BF16).unwrap()
+            } else {
+                Tensor::from_vec(
+                    t.narrow(0, 0, 33)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap(),
+                    (33, 96),
+                    &dev,
+                )
+                .unwrap()
+            };
+            (
+                n.to_string(),
+                Arc::new(QTensor::quantize(&src, ty).unwrap()),
+            )
+        })
+        .collect();
+        let meta = [
+            (QUANTIZATION_KEY, "q8".to_string()),
+            ("general.architecture", "molmo".into()),
+        ];
+        let ours = dir.join("ours.gguf");
+        write(&ours, &meta, &tensors).unwrap();
+        let mut theirs = std::io::Cursor::new(Vec::new());
+        let values: Vec<(&str, gguf_file::Value)> = meta
+            .iter()
+            .map(|(k, v)| (*k, gguf_file::Value::String(v.clone())))
+            .collect();
+        let meta_refs: Vec<(&str, &gguf_file::Value)> =
+            values.iter().map(|(k, v)| (*k, v)).collect();
+        let refs: Vec<(&str, &QTensor)> = tensors
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.as_ref()))
+            .collect();
+        gguf_file::write(&mut theirs, &meta_refs, &refs).unwrap();
+        assert_eq!(std::fs::read(&ours).unwrap(), theirs.into_inner());
+        let g = GgufCheckpoint::open(&ours).unwrap();
+        assert_eq!(g.metadata(QUANTIZATION_KEY), Some("q8"));
+        assert_eq!(g.block_type("b.weight"), Some(GgmlDType::Q4_0));
+        // A produced tensor that disagrees with its header entry is an error, and no file stays.
+        let bad_path = dir.join("bad.gguf");
+        let entries = vec![GgufEntry {
+            name: "a.weight".into(),
+            shape: vec![64, 96],
+            dtype: GgmlDType::Q8_0,
+        }];
+        let err = write_streaming(&bad_path, &meta, &entries, |_| Ok(tensors[0].1.clone()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("a.weight"), "{err}");
+        assert!(!bad_path.exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

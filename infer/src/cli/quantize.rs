@@ -1,6 +1,7 @@
 //! `graspmolmo quantize`: a model folder whose decoder is weight-only quantized (q8 or q4), loadable
 //! like the original (`--model OUT`): config, tokenizer and processor files copied, every tensor
-//! in one `model.gguf`, validated by opening it again before the folder appears.
+//! in one `model.gguf` (written one tensor at a time), validated by opening it again before the
+//! folder appears.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -82,8 +83,6 @@ impl QuantizeCmd {
         }
         let started = Instant::now();
         eprintln!("quantizing {} to {q} ...", src.display());
-        let tensors = graspmolmo_model::loading::quantize_dir(&src, q).map_err(InferError::from)?;
-
         let parent = match self.out.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
@@ -96,7 +95,7 @@ impl QuantizeCmd {
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "quantized".into());
         let tmp = parent.join(format!(".{name}.{}.partial", std::process::id()));
-        let result = (|| -> anyhow::Result<()> {
+        let result = (|| -> anyhow::Result<std::collections::BTreeMap<String, usize>> {
             std::fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
             for entry in
                 std::fs::read_dir(&src).with_context(|| format!("reading {}", src.display()))?
@@ -114,8 +113,25 @@ impl QuantizeCmd {
                 ("general.architecture", "molmo".to_string()),
                 ("graspmolmo.source", src.display().to_string()),
             ];
-            graspmolmo_weights::gguf::write(&tmp.join(QUANTIZED_FILE), &metadata, &tensors)
-                .map_err(InferError::from)?;
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "quantize {bar:30} {pos}/{len} tensors ({elapsed} elapsed, ETA {eta})",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let counts = graspmolmo_model::loading::quantize_dir(
+                &src,
+                q,
+                &tmp.join(QUANTIZED_FILE),
+                &metadata,
+                |done, total| {
+                    bar.set_length(total as u64);
+                    bar.set_position(done as u64);
+                },
+            )
+            .map_err(InferError::from)?;
+            bar.finish_and_clear();
             // Read back: header, byte ranges, names and shapes against the model.
             let cfg = Config::from_file(tmp.join("config.json")).map_err(InferError::from)?;
             let g = GgufCheckpoint::open(&tmp.join(QUANTIZED_FILE)).map_err(InferError::from)?;
@@ -125,16 +141,15 @@ impl QuantizeCmd {
             .map_err(InferError::from)?;
             std::fs::rename(&tmp, &self.out)
                 .with_context(|| format!("renaming {} to {}", tmp.display(), self.out.display()))?;
-            Ok(())
+            Ok(counts)
         })();
-        if let Err(e) = result {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
-        let mut by_type = std::collections::BTreeMap::<String, usize>::new();
-        for (_, t) in &tensors {
-            *by_type.entry(format!("{:?}", t.dtype())).or_default() += 1;
-        }
+        let by_type = match result {
+            Ok(counts) => counts,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&tmp);
+                return Err(e);
+            }
+        };
         let (before, after) = (folder_bytes(&src), folder_bytes(&self.out));
         let seconds = started.elapsed().as_secs_f64();
         if self.json {
