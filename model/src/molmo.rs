@@ -434,9 +434,9 @@ impl VitBlock {
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self.attention_norm.forward(x)?;
-        let x = bf16_ops::add(x, &self.attention.forward(&h, &h)?)?;
+        let x = crate::ops::residual_add(x, &self.attention.forward(&h, &h)?)?;
         let h = self.ffn_norm.forward(&x)?;
-        bf16_ops::add(&x, &self.w2.forward(&quick_gelu(&self.w1.forward(&h)?)?)?)
+        crate::ops::residual_add(&x, &self.w2.forward(&quick_gelu(&self.w1.forward(&h)?)?)?)
     }
 }
 
@@ -654,8 +654,8 @@ impl VisionBackbone {
 
     /// SwiGLU projector `w2(silu(w1 x) * w3 x)` to the decoder width.
     pub fn project(&self, pooled: &Tensor) -> Result<Tensor> {
-        let gate = candle_nn::ops::silu(&self.w1.forward(pooled)?)?;
-        Ok(self.w2.forward(&(gate * self.w3.forward(pooled)?)?)?)
+        let act = crate::ops::silu_mul(&self.w1.forward(pooled)?, &self.w3.forward(pooled)?)?;
+        Ok(self.w2.forward(&act)?)
     }
 }
 
@@ -811,18 +811,11 @@ impl DecoderBlock {
             .reshape((b, nh, l, hd))?
             .transpose(1, 2)?
             .reshape((b, l, nh * hd))?;
-        let x = bf16_ops::add(x, &self.attn_out.forward(&out)?)?;
+        let x = crate::ops::residual_add(x, &self.attn_out.forward(&out)?)?;
         let h = self.ff_norm.forward(&x)?;
         let u = self.ff_proj.forward(&h)?;
-        let act = match bf16_ops::swiglu(&u, self.mlp_hidden)? {
-            Some(act) => act,
-            None => {
-                let up = u.narrow(2, 0, self.mlp_hidden)?;
-                let gate = u.narrow(2, self.mlp_hidden, self.mlp_hidden)?;
-                (candle_nn::ops::silu(&gate)? * up)?
-            }
-        };
-        bf16_ops::add(&x, &self.ff_out.forward(&act)?)
+        let act = crate::ops::swiglu(&u, self.mlp_hidden)?;
+        crate::ops::residual_add(&x, &self.ff_out.forward(&act)?)
     }
 }
 

@@ -215,6 +215,139 @@ impl candle_core::CustomOp1 for QuickGelu {
 }
 
 // ------------------------------------------------------------------------------------------------
+// Residual add
+// ------------------------------------------------------------------------------------------------
+
+/// `a + b` of two tensors of one shape (a residual connection): for bf16 and f32 on the CPU one
+/// parallel pass (candle's add of contiguous tensors is single-threaded), bit-identical to
+/// candle's; the composed op elsewhere and while gradients are recorded.
+pub(crate) fn residual_add(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    if a.dtype() == DType::BF16 {
+        return crate::bf16_ops::add(a, b);
+    }
+    if fused(a) && b.dtype() == DType::F32 && a.dims() == b.dims() && !differentiable() {
+        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddF32);
+    }
+    a + b
+}
+
+struct AddF32;
+
+impl candle_core::CustomOp2 for AddF32 {
+    fn name(&self) -> &'static str {
+        "f32-add"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let (a, b) = (
+            contiguous_f32(s1, l1, "add lhs")?,
+            contiguous_f32(s2, l2, "add rhs")?,
+        );
+        if a.len() != b.len() {
+            candle_core::bail!("add of {} and {} elements", a.len(), b.len());
+        }
+        let mut out = vec![0f32; a.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
+            .for_each(|(o, (a, b))| add_row(o, a, b));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+kernel! {
+    fn add_row(o: &mut [f32], a: &[f32], b: &[f32]) {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = a + b;
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// SwiGLU
+// ------------------------------------------------------------------------------------------------
+
+/// `silu(gate) * up` of a SwiGLU whose last axis holds `up` in its first `hidden` columns and
+/// `gate` in the next `hidden` (the decoder's fused `ff_proj`): one fused, parallel pass for bf16
+/// or f32 on the CPU (candle's silu of the strided half is one single-threaded pass, the product
+/// another), the composed ops elsewhere and while gradients are recorded.
+pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
+    if let Some(y) = crate::bf16_ops::swiglu(u, hidden)? {
+        return Ok(y);
+    }
+    if fused(u) && !differentiable() && u.dim(D::Minus1)? == 2 * hidden {
+        return u.contiguous()?.apply_op1_no_bwd(&SwiGlu { hidden });
+    }
+    let up = u.narrow(D::Minus1, 0, hidden)?;
+    let gate = u.narrow(D::Minus1, hidden, hidden)?;
+    candle_nn::ops::silu(&gate)? * up
+}
+
+/// `silu(gate) * up` of two tensors of one shape (the projector's `w1 x` and `w3 x`): fused on
+/// the CPU in f32 as [`swiglu`], composed elsewhere.
+pub(crate) fn silu_mul(gate: &Tensor, up: &Tensor) -> candle_core::Result<Tensor> {
+    if fused(gate) && up.dtype() == DType::F32 && gate.dims() == up.dims() && !differentiable() {
+        return gate
+            .contiguous()?
+            .apply_op2_no_bwd(&up.contiguous()?, &SiluMul);
+    }
+    candle_nn::ops::silu(gate)? * up
+}
+
+struct SwiGlu {
+    hidden: usize,
+}
+
+impl candle_core::CustomOp1 for SwiGlu {
+    fn name(&self) -> &'static str {
+        "swiglu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> OpResult {
+        let h = self.hidden;
+        let u = contiguous_f32(storage, layout, "swiglu input")?;
+        let mut out = vec![0f32; u.len() / 2];
+        out.par_chunks_mut(h)
+            .zip(u.par_chunks(2 * h))
+            .for_each(|(o, u)| {
+                let (up, gate) = u.split_at(h);
+                silu_mul_row(o, gate, up)
+            });
+        let mut dims = layout.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = h;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+}
+
+struct SiluMul;
+
+impl candle_core::CustomOp2 for SiluMul {
+    fn name(&self) -> &'static str {
+        "silu-mul"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let gate = contiguous_f32(s1, l1, "silu input")?;
+        let up = contiguous_f32(s2, l2, "silu factor")?;
+        let mut out = vec![0f32; gate.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(gate.par_chunks(1 << 14).zip(up.par_chunks(1 << 14)))
+            .for_each(|(o, (g, u))| silu_mul_row(o, g, u));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+kernel! {
+    /// `gate / (1 + exp(-gate)) * up`, candle's silu times the factor.
+    fn silu_mul_row(o: &mut [f32], gate: &[f32], up: &[f32]) {
+        for ((o, &g), &u) in o.iter_mut().zip(gate).zip(up) {
+            *o = g / (1.0 + exp(-g)) * u;
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
 // Contact-GraspNet's MLP epilogue
 // ------------------------------------------------------------------------------------------------
 
@@ -319,5 +452,51 @@ impl candle_core::CustomOp3 for MlpEpilogue<'_> {
             src.get(j * h..(j + 1) * h)
         })?;
         Ok((CpuStorage::F32(out), (rows.len() / self.pool, h).into()))
+    }
+}
+
+#[cfg(test)]
+mod swiglu_tests {
+    use super::*;
+
+    /// The fused f32 SwiGLU and silu-product against candle's composed ops: within a few ulp
+    /// (our `exp` is within 2 ulp of libm's).
+    #[test]
+    fn fused_swiglu_matches_the_composed_ops() {
+        let u = crate::simd::seeded(&[3, 5, 2 * 100], 8.0, 11)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let up = u.narrow(2, 0, 100).unwrap();
+        let gate = u.narrow(2, 100, 100).unwrap();
+        let want = (candle_nn::ops::silu(&gate).unwrap() * &up).unwrap();
+        let rel = |a: &Tensor| {
+            let d = (a - &want).unwrap().abs().unwrap().max_all().unwrap();
+            d.to_scalar::<f32>().unwrap() / 64.0
+        };
+        assert_eq!(swiglu(&u, 100).unwrap().dims(), &[3, 5, 100]);
+        assert!(rel(&swiglu(&u, 100).unwrap()) < 1e-6);
+        let (g, p) = (gate.contiguous().unwrap(), up.contiguous().unwrap());
+        assert!(rel(&silu_mul(&g, &p).unwrap()) < 1e-6);
+    }
+
+    /// The parallel f32 residual add is candle's add, bit for bit.
+    #[test]
+    fn residual_add_is_candles_add() {
+        let a = crate::simd::seeded(&[7, 3000], 5.0, 12)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let b = crate::simd::seeded(&[7, 3000], 5.0, 13)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let d = (residual_add(&a, &b).unwrap() - (&a + &b).unwrap()).unwrap();
+        assert_eq!(
+            d.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0
+        );
     }
 }
