@@ -9,8 +9,9 @@ use std::sync::Arc;
 use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
-use crate::dense::Dense;
+use crate::dense::{bf16_kernels, Bf16Kernels, Dense};
 
 /// A weight-only quantization of the decoder's matrices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -218,8 +219,19 @@ impl Module for Proj {
             Proj::Quantized { w, mm, bias, .. } => {
                 let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
                 if rows >= DEQUANTIZE_ROWS && x.device().is_cpu() {
-                    // Many rows (a prefill): one dense matrix for this product and the f32
-                    // GEMM beat a block dot product per row, as llama.cpp does for batches.
+                    // Many rows (a prefill): one dense matrix for this product and a GEMM beat
+                    // a block dot product per row, as llama.cpp does for batches. Where oneDNN's
+                    // AMX kernels run, in bf16 (decode's block products round the activations
+                    // to 8 bits; bf16 keeps 8 significant bits of weights and activations).
+                    if x.dtype() == DType::F32 && bf16_kernels() == Bf16Kernels::OneDnn {
+                        let w = match q8_0_to_bf16(w)? {
+                            Some(w) => w,
+                            None => w.dequantize(x.device())?.to_dtype(DType::BF16)?,
+                        };
+                        let b = bias.as_ref().map(|b| b.to_dtype(DType::BF16)).transpose()?;
+                        let y = Dense::new(w, b).forward(&x.to_dtype(DType::BF16)?)?;
+                        return y.to_dtype(DType::F32);
+                    }
                     let w = w.dequantize(x.device())?.to_dtype(x.dtype())?;
                     return Dense::new(w, bias.clone()).forward(x);
                 }
@@ -233,10 +245,62 @@ impl Module for Proj {
     }
 }
 
+/// Bytes of one Q8_0 block: an f16 scale, then 32 signed 8-bit values.
+const Q8_0_BLOCK_BYTES: usize = 34;
+
+/// The bf16 matrix of a Q8_0 CPU tensor [n, k], rows in parallel: `scale * q` rounded once, the
+/// values candle's (single-threaded, f32) dequantize gives, cast to bf16. `None` for other
+/// block types or devices.
+fn q8_0_to_bf16(w: &QTensor) -> candle_core::Result<Option<Tensor>> {
+    if w.dtype() != GgmlDType::Q8_0 || !w.device().is_cpu() {
+        return Ok(None);
+    }
+    let (n, k) = w.shape().dims2()?;
+    let data = w.data()?;
+    let row_bytes = k / 32 * Q8_0_BLOCK_BYTES;
+    if !k.is_multiple_of(32) || data.len() != n * row_bytes {
+        return Ok(None);
+    }
+    let mut out = vec![half::bf16::ZERO; n * k];
+    out.par_chunks_mut(k)
+        .zip(data.par_chunks(row_bytes))
+        .for_each(|(o, row)| q8_0_row_to_bf16(o, row));
+    Tensor::from_vec(out, (n, k), &candle_core::Device::Cpu).map(Some)
+}
+
+crate::simd::kernel! {
+    fn q8_0_row_to_bf16(o: &mut [half::bf16], row: &[u8]) {
+        for (o, b) in o.chunks_mut(32).zip(row.chunks(Q8_0_BLOCK_BYTES)) {
+            let d = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
+            for (o, &q) in o.iter_mut().zip(&b[2..]) {
+                *o = crate::simd::f32_to_bf16(d * f32::from(q as i8));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// The parallel Q8_0 -> bf16 dequantization gives candle's dequantized values in bf16.
+    #[test]
+    fn q8_0_to_bf16_is_candles_dequantize() {
+        let t = crate::simd::seeded(&[48, 96], 3.0, 21)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let q = QTensor::quantize(&t, GgmlDType::Q8_0).unwrap();
+        let ours = q8_0_to_bf16(&q).unwrap().expect("Q8_0 on the CPU");
+        let want = q
+            .dequantize(&Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::BF16)
+            .unwrap();
+        assert_eq!(crate::simd::max_abs_diff(&ours, &want), 0.0);
+        let q4 = QTensor::quantize(&t, GgmlDType::Q4_0).unwrap();
+        assert!(q8_0_to_bf16(&q4).unwrap().is_none());
+    }
 
     #[test]
     fn block_formats_follow_the_row_length() {
