@@ -19,7 +19,11 @@ fn applies(x: &Tensor) -> bool {
     x.dtype() == DType::BF16 && x.device().is_cpu() && !crate::ops::differentiable()
 }
 
-fn data<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [bf16]> {
+pub(crate) fn data<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [bf16]> {
     match (s, l.contiguous_offsets()) {
         (CpuStorage::BF16(v), Some((a, b))) => Ok(&v[a..b]),
         _ => candle_core::bail!("{what} must be a contiguous bf16 tensor"),
@@ -76,45 +80,6 @@ impl CustomOp1 for QuickGelu {
             .zip(x.par_chunks(CHUNK))
             .for_each(|(o, x)| quick_gelu_rows(o, x));
         Ok((CpuStorage::BF16(out), l.shape().clone()))
-    }
-}
-
-/// `silu(gate) * up` of a SwiGLU whose input holds `up` in the first `hidden` columns of the
-/// last axis and `gate` in the next `hidden`, or `None` where it does not apply.
-pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Option<Tensor>> {
-    if !applies(u) || u.dim(D::Minus1)? != 2 * hidden {
-        return Ok(None);
-    }
-    u.contiguous()?
-        .apply_op1_no_bwd(&SwiGlu { hidden })
-        .map(Some)
-}
-
-struct SwiGlu {
-    hidden: usize,
-}
-
-impl CustomOp1 for SwiGlu {
-    fn name(&self) -> &'static str {
-        "bf16-swiglu"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> OpResult {
-        let h = self.hidden;
-        let u = data(s, l, "swiglu input")?;
-        let rows = u.len() / (2 * h).max(1);
-        let mut out = vec![bf16::ZERO; rows * h];
-        out.par_chunks_mut(h)
-            .zip(u.par_chunks(2 * h))
-            .for_each(|(o, u)| {
-                let (up, gate) = u.split_at(h);
-                swiglu_row(o, up, gate)
-            });
-        let mut dims = l.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = h;
-        }
-        Ok((CpuStorage::BF16(out), Shape::from(dims)))
     }
 }
 
@@ -180,7 +145,7 @@ kernel! {
 
 kernel! {
     /// As candle's composed bf16 ops round: `g / (1 + exp(-g))` step by step, then the product.
-    fn swiglu_row(o: &mut [bf16], up: &[bf16], gate: &[bf16]) {
+    pub(crate) fn swiglu_row(o: &mut [bf16], up: &[bf16], gate: &[bf16]) {
         for ((o, &up), &g) in o.iter_mut().zip(up).zip(gate) {
             let g = f32_of(g);
             let e = f32_of(bf16_of(exp(-g)));
@@ -231,7 +196,7 @@ mod tests {
         let composed = (candle_nn::ops::silu(&u.narrow(1, h, h).unwrap()).unwrap()
             * u.narrow(1, 0, h).unwrap())
         .unwrap();
-        let fused = swiglu(&u, h).unwrap().expect("bf16 on the CPU");
+        let fused = crate::ops::swiglu(&u, h).unwrap();
         assert_eq!(fused.dims(), &[4, h]);
         // Outputs up to |3 * 3|: two bf16 roundings at that size are below 0.08.
         assert!(max_abs_diff(&fused, &composed) < 0.08);
@@ -261,7 +226,6 @@ mod tests {
     fn other_dtypes_fall_back() {
         let x = values(8, 1.0, 6).to_dtype(DType::F32).unwrap();
         assert!(quick_gelu(&x).unwrap().is_none());
-        assert!(swiglu(&x, 4).unwrap().is_none());
         let _scope = crate::AutogradScope::enter();
         let b = values(8, 1.0, 7);
         assert!(quick_gelu(&b).unwrap().is_none());

@@ -226,30 +226,39 @@ pub(crate) fn residual_add(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor
         return crate::bf16_ops::add(a, b);
     }
     if fused(a) && b.dtype() == DType::F32 && a.dims() == b.dims() && !differentiable() {
-        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddF32);
+        let add = Zip2 {
+            name: "f32-add",
+            row: add_row,
+        };
+        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &add);
     }
     a + b
 }
 
-struct AddF32;
+/// An element-wise op of two contiguous f32 tensors of one length: `row(out, a, b)` over
+/// parallel chunks.
+struct Zip2 {
+    name: &'static str,
+    row: fn(&mut [f32], &[f32], &[f32]),
+}
 
-impl candle_core::CustomOp2 for AddF32 {
+impl candle_core::CustomOp2 for Zip2 {
     fn name(&self) -> &'static str {
-        "f32-add"
+        self.name
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
         let (a, b) = (
-            contiguous_f32(s1, l1, "add lhs")?,
-            contiguous_f32(s2, l2, "add rhs")?,
+            contiguous_f32(s1, l1, "first input")?,
+            contiguous_f32(s2, l2, "second input")?,
         );
         if a.len() != b.len() {
-            candle_core::bail!("add of {} and {} elements", a.len(), b.len());
+            candle_core::bail!("{} of {} and {} elements", self.name, a.len(), b.len());
         }
         let mut out = vec![0f32; a.len()];
         out.par_chunks_mut(1 << 14)
             .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
-            .for_each(|(o, (a, b))| add_row(o, a, b));
+            .for_each(|(o, (a, b))| (self.row)(o, a, b));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -271,10 +280,8 @@ kernel! {
 /// or f32 on the CPU (candle's silu of the strided half is one single-threaded pass, the product
 /// another), the composed ops elsewhere and while gradients are recorded.
 pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
-    if let Some(y) = crate::bf16_ops::swiglu(u, hidden)? {
-        return Ok(y);
-    }
-    if fused(u) && !differentiable() && u.dim(D::Minus1)? == 2 * hidden {
+    let cpu = u.device().is_cpu() && matches!(u.dtype(), DType::F32 | DType::BF16);
+    if cpu && !differentiable() && u.dim(D::Minus1)? == 2 * hidden {
         return u.contiguous()?.apply_op1_no_bwd(&SwiGlu { hidden });
     }
     let up = u.narrow(D::Minus1, 0, hidden)?;
@@ -286,9 +293,11 @@ pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
 /// the CPU in f32 as [`swiglu`], composed elsewhere.
 pub(crate) fn silu_mul(gate: &Tensor, up: &Tensor) -> candle_core::Result<Tensor> {
     if fused(gate) && up.dtype() == DType::F32 && gate.dims() == up.dims() && !differentiable() {
-        return gate
-            .contiguous()?
-            .apply_op2_no_bwd(&up.contiguous()?, &SiluMul);
+        let op = Zip2 {
+            name: "silu-mul",
+            row: silu_mul_row,
+        };
+        return gate.contiguous()?.apply_op2_no_bwd(&up.contiguous()?, &op);
     }
     candle_nn::ops::silu(gate)? * up
 }
@@ -304,38 +313,41 @@ impl candle_core::CustomOp1 for SwiGlu {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> OpResult {
         let h = self.hidden;
-        let u = contiguous_f32(storage, layout, "swiglu input")?;
-        let mut out = vec![0f32; u.len() / 2];
-        out.par_chunks_mut(h)
-            .zip(u.par_chunks(2 * h))
-            .for_each(|(o, u)| {
-                let (up, gate) = u.split_at(h);
-                silu_mul_row(o, gate, up)
-            });
+        let storage = match storage {
+            CpuStorage::F32(_) => CpuStorage::F32(halves(
+                contiguous_f32(storage, layout, "swiglu input")?,
+                h,
+                |o, up, gate| silu_mul_row(o, gate, up),
+            )),
+            CpuStorage::BF16(_) => CpuStorage::BF16(halves(
+                crate::bf16_ops::data(storage, layout, "swiglu input")?,
+                h,
+                crate::bf16_ops::swiglu_row,
+            )),
+            _ => candle_core::bail!("swiglu input must be f32 or bf16"),
+        };
         let mut dims = layout.dims().to_vec();
         if let Some(last) = dims.last_mut() {
             *last = h;
         }
-        Ok((CpuStorage::F32(out), Shape::from(dims)))
+        Ok((storage, Shape::from(dims)))
     }
 }
 
-struct SiluMul;
-
-impl candle_core::CustomOp2 for SiluMul {
-    fn name(&self) -> &'static str {
-        "silu-mul"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
-        let gate = contiguous_f32(s1, l1, "silu input")?;
-        let up = contiguous_f32(s2, l2, "silu factor")?;
-        let mut out = vec![0f32; gate.len()];
-        out.par_chunks_mut(1 << 14)
-            .zip(gate.par_chunks(1 << 14).zip(up.par_chunks(1 << 14)))
-            .for_each(|(o, (g, u))| silu_mul_row(o, g, u));
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
+/// `row(out, up, gate)` over rows of `2 h` values whose halves are `up` and `gate`, in parallel.
+fn halves<T: Copy + Default + Send + Sync>(
+    u: &[T],
+    h: usize,
+    row: impl Fn(&mut [T], &[T], &[T]) + Sync,
+) -> Vec<T> {
+    let mut out = vec![T::default(); u.len() / 2];
+    out.par_chunks_mut(h.max(1))
+        .zip(u.par_chunks((2 * h).max(1)))
+        .for_each(|(o, u)| {
+            let (up, gate) = u.split_at(h);
+            row(o, up, gate)
+        });
+    out
 }
 
 kernel! {

@@ -286,15 +286,11 @@ fn streamed_quantize_writes_the_blocks_of_quantize_on_load() {
             let (h, _) = m.decode_hidden(x, &mut m.new_cache(), false).unwrap();
             m.logits(&h).unwrap()
         };
-        let d = (logits(&from_file) - logits(&on_load))
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert_eq!(d, 0.0, "{q}: logits of the file against quantize-on-load");
+        assert_eq!(
+            f32s(&logits(&from_file)),
+            f32s(&logits(&on_load)),
+            "{q}: logits of the file against quantize-on-load"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
