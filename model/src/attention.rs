@@ -114,11 +114,8 @@ fn attend(
                 row0: r0,
                 to_bf16: v3.dtype() == DType::BF16,
             })?;
-            let probs = match (probs.dtype(), v3.dtype()) {
-                (a, b) if a == b => probs,
-                (_, b) => probs.to_dtype(b)?,
-            };
-            parts.push(matmul(&probs, &v3)?);
+            // f32 or bf16 already; f16 values take one more cast.
+            parts.push(matmul(&probs.to_dtype(v3.dtype())?, &v3)?);
         }
         Tensor::cat(&parts, 1)?
     } else {

@@ -245,9 +245,6 @@ impl Module for Proj {
     }
 }
 
-/// Bytes of one Q8_0 block: an f16 scale, then 32 signed 8-bit values.
-const Q8_0_BLOCK_BYTES: usize = 34;
-
 /// The bf16 matrix of a Q8_0 CPU tensor [n, k], rows in parallel: `scale * q` rounded once, the
 /// values candle's (single-threaded, f32) dequantize gives, cast to bf16. `None` for other
 /// block types or devices.
@@ -257,20 +254,22 @@ fn q8_0_to_bf16(w: &QTensor) -> candle_core::Result<Option<Tensor>> {
     }
     let (n, k) = w.shape().dims2()?;
     let data = w.data()?;
-    let row_bytes = k / 32 * Q8_0_BLOCK_BYTES;
-    if !k.is_multiple_of(32) || data.len() != n * row_bytes {
+    // A block: an f16 scale, then `block` signed 8-bit values (candle's `BlockQ8_0`).
+    let (block, block_bytes) = (GgmlDType::Q8_0.block_size(), GgmlDType::Q8_0.type_size());
+    let row_bytes = k / block * block_bytes;
+    if !k.is_multiple_of(block) || data.len() != n * row_bytes {
         return Ok(None);
     }
     let mut out = vec![half::bf16::ZERO; n * k];
     out.par_chunks_mut(k)
         .zip(data.par_chunks(row_bytes))
-        .for_each(|(o, row)| q8_0_row_to_bf16(o, row));
+        .for_each(|(o, row)| q8_0_row_to_bf16(o, row, block, block_bytes));
     Tensor::from_vec(out, (n, k), &candle_core::Device::Cpu).map(Some)
 }
 
 crate::simd::kernel! {
-    fn q8_0_row_to_bf16(o: &mut [half::bf16], row: &[u8]) {
-        for (o, b) in o.chunks_mut(32).zip(row.chunks(Q8_0_BLOCK_BYTES)) {
+    fn q8_0_row_to_bf16(o: &mut [half::bf16], row: &[u8], block: usize, block_bytes: usize) {
+        for (o, b) in o.chunks_mut(block).zip(row.chunks(block_bytes)) {
             let d = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
             for (o, &q) in o.iter_mut().zip(&b[2..]) {
                 *o = crate::simd::f32_to_bf16(d * f32::from(q as i8));
