@@ -1,16 +1,26 @@
 #!/usr/bin/env bash
-# Compile-checks the `cuda` feature on a machine without a GPU: the model (with candle's CUDA
-# quantized kernels, compiled by nvcc for CUDA_COMPUTE_CAP), the predictor and CLI, the trainer,
-# then links the `graspmolmo` binary against the toolkit's libraries and a driver stub.
-# Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). Cold: ~7 min on 2 cores for the kernels.
-#   scripts/cuda-check.sh      # CUDA_COMPUTE_CAP=80 scripts/cuda-check.sh for PTX that newer GPUs JIT
+# Compile-checks the GPU features on a machine without a GPU: every crate and target of the
+# workspace with `cuda` (candle's CUDA kernels, quantized ones included, compiled by nvcc for
+# CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
+# links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
+# and a driver stub. Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). `.ci/run` runs it
+# with --no-link (cold: ~7 min on 2 cores, most of it nvcc on candle's kernels; a link build
+# compiles the workspace once more).
+#   scripts/cuda-check.sh [--no-link]   # CUDA_COMPUTE_CAP=80 ... for PTX that newer GPUs JIT
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/cuda-env.sh
 source scripts/cuda-env.sh
 set -euo pipefail
-cargo check -p graspmolmo-model -p graspmolmo-infer --all-targets --features graspmolmo-model/cuda
-cargo check -p graspmolmo-train --all-targets --features cuda
-cargo build -p graspmolmo-infer --features cuda --bin graspmolmo
-ldd target/debug/graspmolmo | grep -E "libcuda|libcublas|libcurand|libnvrtc" || true
+cargo check --locked --workspace --all-targets \
+    --features graspmolmo-model/cuda,graspmolmo-train/nccl
+if [ "${1:-}" = "--no-link" ]; then
+    echo "cuda-check: ok (cuda and nccl compiled; not linked)"
+    exit 0
+fi
+cargo build --locked -p graspmolmo-infer --features graspmolmo-model/cuda --bin graspmolmo
+cargo build --locked -p graspmolmo-train --features nccl --bin graspmolmo-train
+for bin in graspmolmo graspmolmo-train; do
+    ldd "target/debug/$bin" | grep -E "libcuda|libcublas|libcurand|libnvrtc|libnccl" || true
+done
 echo "cuda-check: ok (compiled and linked; running needs a GPU and its driver's libcuda.so.1)"

@@ -34,13 +34,20 @@ pub type Result<T> = std::result::Result<T, ModelError>;
 /// Picks the compute device: CUDA or Metal device 0 when that feature is built and a device is
 /// present, the CPU otherwise.
 pub fn default_device() -> candle_core::Device {
+    device_at(0)
+}
+
+/// CUDA or Metal device `ordinal` (a data-parallel rank's local rank) when that feature is built
+/// and the device is present, the CPU otherwise.
+pub fn device_at(ordinal: usize) -> candle_core::Device {
     #[cfg(feature = "cuda")]
-    if let Ok(d) = candle_core::Device::new_cuda(0) {
+    if let Ok(d) = candle_core::Device::new_cuda(ordinal) {
         return d;
     }
     #[cfg(feature = "metal")]
-    if let Ok(d) = candle_core::Device::new_metal(0) {
+    if let Ok(d) = candle_core::Device::new_metal(ordinal) {
         return d;
     }
+    let _ = ordinal;
     candle_core::Device::Cpu
 }

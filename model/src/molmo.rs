@@ -470,18 +470,8 @@ impl VisionTransformer {
 
     /// `crops` [N, 576, 588] -> the selected block outputs concatenated, class token kept: [N, 577, C].
     fn forward(&self, crops: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, _, _) = crops.dims3()?;
-        let x = self.patch_embedding.forward(crops)?;
-        let e = x.dim(2)?;
-        let cls = self
-            .class_embedding
-            .reshape((1, 1, e))?
-            .expand((n, 1, e))?
-            .to_dtype(x.dtype())?;
-        let x = Tensor::cat(&[&cls, &x], 1)?;
-        let x = x.broadcast_add(&self.positional_embedding.unsqueeze(0)?)?;
-        let mut x = self.pre_ln.forward(&x)?;
-        let last = self.selected.iter().copied().max().unwrap_or(0);
+        let mut x = self.stem(crops)?;
+        let last = self.last_block();
         let mut kept: Vec<(usize, Tensor)> = Vec::with_capacity(self.selected.len());
         for (i, block) in self.blocks.iter().enumerate().take(last + 1) {
             x = block.forward(&x)?;
@@ -495,6 +485,26 @@ impl VisionTransformer {
             .filter_map(|s| kept.iter().find(|(i, _)| i == s).map(|(_, t)| t.clone()))
             .collect();
         Tensor::cat(&parts, 2)
+    }
+
+    /// The last block whose output is used (later blocks never run).
+    fn last_block(&self) -> usize {
+        self.selected.iter().copied().max().unwrap_or(0)
+    }
+
+    /// Patch embedding, class token, positions and `pre_ln`: the input of block 0, [N, 577, E].
+    fn stem(&self, crops: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, _, _) = crops.dims3()?;
+        let x = self.patch_embedding.forward(crops)?;
+        let e = x.dim(2)?;
+        let cls = self
+            .class_embedding
+            .reshape((1, 1, e))?
+            .expand((n, 1, e))?
+            .to_dtype(x.dtype())?;
+        let x = Tensor::cat(&[&cls, &x], 1)?;
+        let x = x.broadcast_add(&self.positional_embedding.unsqueeze(0)?)?;
+        self.pre_ln.forward(&x)
     }
 }
 
@@ -521,6 +531,19 @@ impl ImageInputs {
             images,
             image_masks,
             image_input_idx: vec![image_input_idx.to_vec()],
+        })
+    }
+
+    /// The same inputs on `device` (the model's), e.g. from host-built arrays to a GPU.
+    pub fn to_device(&self, device: &Device) -> Result<Self> {
+        Ok(Self {
+            images: self.images.to_device(device)?,
+            image_masks: self
+                .image_masks
+                .as_ref()
+                .map(|m| m.to_device(device))
+                .transpose()?,
+            image_input_idx: self.image_input_idx.clone(),
         })
     }
 }
@@ -600,12 +623,55 @@ impl VisionBackbone {
         Ok(f.reshape((b, t, v.image_num_pos, v.feature_dim()))?)
     }
 
+    /// The ViT one layer at a time (training recomputes blocks in backward): the input of
+    /// block 0 for `images` [B, T, 576, 588], as [B*T, 577, E].
+    pub fn vit_stem(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, t) = self.check_images(images, None)?;
+        let v = &self.cfg;
+        let crops = images.reshape((b * t, v.patches_per_crop(), v.patch_dim()))?;
+        Ok(self.vit.stem(&crops)?)
+    }
+
+    /// ViT block `i` over `x` [N, 577, E].
+    pub fn vit_block(&self, i: usize, x: &Tensor) -> Result<Tensor> {
+        let block = self.vit.blocks.get(i).ok_or_else(|| ModelError::Shape {
+            what: "ViT block index",
+            found: vec![i],
+            expected: format!("below {}", self.vit.blocks.len()),
+        })?;
+        Ok(block.forward(x)?)
+    }
+
+    /// The blocks whose outputs make the features, in concatenation order (blocks after the
+    /// largest never run).
+    pub fn vit_selected(&self) -> &[usize] {
+        &self.vit.selected
+    }
+
+    /// [`Self::vit_features`] from the selected blocks' outputs (in [`Self::vit_selected`]
+    /// order, each [B*T, 577, E]) of `b` x `t` crops.
+    pub fn vit_concat(&self, outputs: &[Tensor], b: usize, t: usize) -> Result<Tensor> {
+        let v = &self.cfg;
+        Ok(Tensor::cat(outputs, 2)?.reshape((b, t, v.image_num_pos, v.feature_dim()))?)
+    }
+
     /// Patch features with the class token dropped, all-(-1) crops zeroed and `pad_embed` added
     /// by the masks (row k of the masks goes with crop k, as the processor pairs them).
     pub fn padded_features(&self, images: &Tensor, masks: Option<&Tensor>) -> Result<Tensor> {
+        let vit = self.vit_features(images)?;
+        self.padded_from_vit(&vit, images, masks)
+    }
+
+    /// [`Self::padded_features`] from ViT features already computed for `images`.
+    pub fn padded_from_vit(
+        &self,
+        vit: &Tensor,
+        images: &Tensor,
+        masks: Option<&Tensor>,
+    ) -> Result<Tensor> {
         self.check_images(images, masks)?;
         let np = self.cfg.patches_per_crop();
-        let feats = self.vit_features(images)?.narrow(2, 1, np)?;
+        let feats = vit.narrow(2, 1, np)?;
         let dtype = feats.dtype();
         // Crops made only of -1 (batch padding) contribute nothing.
         let all_minus_one = images
@@ -968,10 +1034,23 @@ impl Molmo {
 
     /// Pooled (pre-projector) features of every cell: [B, T, 144, E].
     pub fn pooled_features(&self, inputs: &ImageInputs) -> Result<Tensor> {
-        let images = inputs.images.to_dtype(self.dtype)?;
-        let feats = self
-            .vision
-            .padded_features(&images, inputs.image_masks.as_ref())?;
+        self.pooled_from(inputs, None)
+    }
+
+    /// The images as the vision tower takes them (in the model's dtype).
+    pub fn vision_input(&self, inputs: &ImageInputs) -> Result<Tensor> {
+        Ok(inputs.images.to_dtype(self.dtype)?)
+    }
+
+    /// Pooled features, from `vit` ([`VisionBackbone::vit_features`] of [`Self::vision_input`])
+    /// when given.
+    fn pooled_from(&self, inputs: &ImageInputs, vit: Option<&Tensor>) -> Result<Tensor> {
+        let images = self.vision_input(inputs)?;
+        let masks = inputs.image_masks.as_ref();
+        let feats = match vit {
+            Some(vit) => self.vision.padded_from_vit(vit, &images, masks)?,
+            None => self.vision.padded_features(&images, masks)?,
+        };
         self.vision.pool(&feats)
     }
 
@@ -985,9 +1064,19 @@ impl Molmo {
     /// Encodes the image once for generation: runs the tower and projects only the cells whose
     /// `image_input_idx` is non-negative (the overlap margins are never used by the decoder).
     pub fn encode_image(&self, inputs: &ImageInputs) -> Result<EncodedImage> {
+        self.encode_image_with(inputs, None)
+    }
+
+    /// [`Self::encode_image`], from ViT features already computed (training computes them one
+    /// block at a time) when given.
+    pub fn encode_image_with(
+        &self,
+        inputs: &ImageInputs,
+        vit: Option<&Tensor>,
+    ) -> Result<EncodedImage> {
         let b = self.check_index(inputs)?;
         self.vision_encodings.fetch_add(1, Ordering::Relaxed);
-        let pooled = self.pooled_features(inputs)?;
+        let pooled = self.pooled_from(inputs, vit)?;
         let (_, t, p, e) = pooled.dims4()?;
         let pooled = pooled.reshape((b, t * p, e))?;
         let mut rows = Vec::with_capacity(b);
@@ -1141,6 +1230,27 @@ impl Molmo {
         }
         cache.len = start + l;
         Ok((self.ln_f.forward(&x)?, inputs))
+    }
+
+    /// Decoder blocks.
+    pub fn num_blocks(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Decoder block `i` over a whole sequence `x` [B, L, hidden] from position 0 without a
+    /// cache (training recomputes blocks in backward): what [`Self::decode_hidden`] runs.
+    pub fn decoder_block(&self, i: usize, x: &Tensor) -> Result<Tensor> {
+        let block = self.blocks.get(i).ok_or_else(|| ModelError::Shape {
+            what: "decoder block index",
+            found: vec![i],
+            expected: format!("below {}", self.blocks.len()),
+        })?;
+        Ok(block.forward(x, &self.rotary, 0, &mut None)?)
+    }
+
+    /// The final norm `ln_f` (after the last block).
+    pub fn final_norm(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.ln_f.forward(x)?)
     }
 
     /// The output head's weight [vocab, hidden] (the trainer differentiates the head itself);

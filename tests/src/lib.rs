@@ -14,6 +14,32 @@ pub fn fixtures_dir() -> PathBuf {
     }
 }
 
+/// The device the parity tests run on: `$GRASPMOLMO_TEST_DEVICE` = `cpu` (the default) or
+/// `cuda[:N]` (a build with the `cuda` feature; `scripts/gpu-check.sh` sets it).
+pub fn test_device() -> candle_core::Device {
+    let want = std::env::var("GRASPMOLMO_TEST_DEVICE").unwrap_or_default();
+    match want.trim() {
+        "" | "cpu" => candle_core::Device::Cpu,
+        s if s.starts_with("cuda") => {
+            let ordinal = s
+                .strip_prefix("cuda:")
+                .map(|n| {
+                    n.parse()
+                        .expect("GRASPMOLMO_TEST_DEVICE=cuda:N takes a number")
+                })
+                .unwrap_or(0);
+            let d = graspmolmo_model::device_at(ordinal);
+            assert!(
+                d.is_cuda(),
+                "GRASPMOLMO_TEST_DEVICE={s}: no CUDA device {ordinal} in this build (build with the \
+                 cuda feature, on a machine with a GPU)"
+            );
+            d
+        }
+        other => panic!("GRASPMOLMO_TEST_DEVICE={other:?}: expected cpu or cuda[:N]"),
+    }
+}
+
 /// A path inside the fixture root.
 pub fn fixture(rel: impl AsRef<Path>) -> PathBuf {
     fixtures_dir().join(rel)

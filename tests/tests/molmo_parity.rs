@@ -1,19 +1,20 @@
 //! Parity of the candle Molmo with the reference implementation on the tiny random fixture
-//! (`molmo-tiny/`): intermediate tensors, hidden states, logits and greedy tokens, f32 on CPU.
+//! (`molmo-tiny/`): intermediate tensors, hidden states, logits and greedy tokens, f32 on the CPU
+//! (or on the GPU `GRASPMOLMO_TEST_DEVICE` names, see `scripts/gpu-check.sh`).
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_core::{DType, IndexOp, Tensor};
 use graspmolmo_model::{generation::argmax, GenerationConfig, ImageInputs, Molmo};
 use graspmolmo_tests::{
-    assert_close, f32s, fixture, i64s, load_safetensors as load, read_json, tiny_image_prompt,
-    u32s, TinyImagePrompt,
+    assert_close, f32s, fixture, i64s, load_safetensors as load, read_json, test_device,
+    tiny_image_prompt, u32s, TinyImagePrompt,
 };
 
 const TOL: f32 = 1e-4;
 
 fn load_model() -> Molmo {
-    Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).expect("tiny model loads")
+    Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &test_device()).expect("tiny model loads")
 }
 
 /// Checks logits at the stored positions, and at every position the reference's top-10 values
@@ -78,6 +79,7 @@ fn check_logits(model: &Molmo, hidden: &Tensor, refs: &HashMap<String, Tensor>, 
 fn image_prompt_matches_reference() {
     let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
     let model = load_model();
+    let image = image.to_device(model.device()).unwrap();
     assert_eq!(ids, u32s(&refs["input_ids"]));
 
     // ViT: selected layers of the listed crops (class token dropped) and the class tokens.
@@ -252,6 +254,8 @@ fn several_prompts_share_one_encoding() {
         Some(inputs["image_masks"].clone()),
         &idx,
     )
+    .unwrap()
+    .to_device(model.device())
     .unwrap();
     let encoded = model.encode_image(&image).unwrap();
     let mut other = ids.clone();

@@ -2,11 +2,12 @@
 //! config (`tests/fixtures/molmo-tiny`) and the mid-size config of `graspmolmo bench model`
 //! (decoder 896 x 24 layers, full ViT-L/14-336), one GraspMolmo-style example of a 640x480 image
 //! (7 crops; the mid-size step needs more than 24 GiB there) or, with `small`, of a 64x48 one.
-//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs] [small]
+//! `recompute` recomputes the ViT's and the decoder's blocks in backward (activation
+//! checkpointing): compare the peak RSS of two runs.
+//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs] [small] [recompute]
 
 use std::time::Instant;
 
-use candle_core::Device;
 use graspmolmo_data::{Processor, RgbImage};
 use graspmolmo_train::batch::tokenize_with;
 use graspmolmo_train::data::{Example, ImageSource, Message};
@@ -25,7 +26,8 @@ fn main() -> anyhow::Result<()> {
     let tiny = root.join("tests/fixtures/molmo-tiny");
     let processor = Processor::from_dir(&tiny)?;
     // The GraspMolmo-sized 640x480 image (7 crops) or, with `small`, a 64x48 one (2 crops).
-    let small = args.get(3).is_some_and(|s| s == "small");
+    let small = args.iter().skip(3).any(|s| s == "small");
+    let recompute = args.iter().skip(3).any(|s| s == "recompute");
     let image_name = if small {
         "img_64x48.png"
     } else {
@@ -40,7 +42,7 @@ fn main() -> anyhow::Result<()> {
         }],
         style: Some("pointing".into()),
     };
-    let device = Device::Cpu;
+    let device = graspmolmo_model::default_device();
     let ex = tokenize_with(&processor, &example, 0, false, &device)?;
     let mid_dir = tempfile::tempdir()?;
     let mid_cfg = mid_dir.path().join("config.json");
@@ -57,7 +59,10 @@ fn main() -> anyhow::Result<()> {
     );
     println!("|---|---|---|---|---|---|");
     for (name, cfg) in configs {
-        let model = TrainModel::random(&cfg, 0, &FreezeSpec::default(), &device)?;
+        let mut model = TrainModel::random(&cfg, 0, &FreezeSpec::default(), &device)?;
+        if recompute {
+            model.recompute = graspmolmo_train::recompute::Recompute::all();
+        }
         let n_params: usize = model
             .trained
             .iter()

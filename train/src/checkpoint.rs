@@ -8,7 +8,8 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
+use graspmolmo_weights::checkpoint::{write_safetensors_streaming, SafetensorsEntry};
 use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
@@ -106,6 +107,8 @@ pub fn save(
 ) -> Result<PathBuf> {
     let comm = par.comm.as_ref();
     let lead = comm.rank() == 0;
+    // Half-precision weights on the ranks: the model file gets the gathered f32 masters.
+    let gathered = par.zero.as_ref().is_some_and(|z| z.master.is_some());
     let name = step_dir_name(state.step);
     let target = root.join(&name);
     let partial = root.join(format!(".{name}.partial"));
@@ -115,7 +118,10 @@ pub fn save(
             std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
         }
         std::fs::create_dir_all(&partial).map_err(io(&partial))?;
-        write_model(&partial, files, model)?;
+        match gathered {
+            true => write_model_files(&partial, files, &model.config_json)?,
+            false => write_model(&partial, files, model)?,
+        }
         let nth = WRITES.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
         if std::env::var(STALL_ENV)
             .ok()
@@ -153,6 +159,9 @@ pub fn save(
         }
     }
     comm.barrier()?;
+    if gathered {
+        write_gathered_weights(&partial, model, optimizer, par)?;
+    }
     if let Some(z) = &par.zero {
         let n = z.exp_avg.len();
         let dev = candle_core::Device::Cpu;
@@ -188,6 +197,63 @@ pub fn save(
     }
     comm.barrier()?;
     Ok(target)
+}
+
+/// `model.safetensors` of a run whose ranks hold half-precision weights: the f32 master weights
+/// gathered from the ZeRO-1 shards one tensor at a time (a collective: every rank takes part,
+/// rank 0 writes), the frozen weights as loaded.
+fn write_gathered_weights(
+    dir: &Path,
+    model: &TrainModel,
+    optimizer: &Optimizer,
+    par: &crate::parallel::DataParallel,
+) -> Result<()> {
+    let index: HashMap<&str, usize> = optimizer
+        .params
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (p.name.as_str(), i))
+        .collect();
+    let names: Vec<&String> = model.weights.keys().collect();
+    let tensor = |i: usize| -> Result<Tensor> {
+        match index.get(names[i].as_str()) {
+            Some(&k) => par.gather_master(optimizer, k),
+            None => Ok(model.weights[names[i]].to_dtype(DType::F32)?),
+        }
+    };
+    if par.rank() != 0 {
+        for (i, n) in names.iter().enumerate() {
+            if index.contains_key(n.as_str()) {
+                tensor(i)?;
+            }
+        }
+        return Ok(());
+    }
+    let entries: Vec<SafetensorsEntry> = names
+        .iter()
+        .map(|n| SafetensorsEntry {
+            name: n.to_string(),
+            dtype: DType::F32,
+            shape: model.weights[*n].dims().to_vec(),
+        })
+        .collect();
+    let path = dir.join("model.safetensors");
+    let mut failure = None;
+    let written = write_safetensors_streaming(&path, &entries, |i| {
+        tensor(i).map_err(|e| {
+            let what = format!("the master weights of {}", names[i]);
+            failure = Some(e);
+            graspmolmo_weights::WeightsError::Fetch {
+                what,
+                reason: "see the trainer's error".into(),
+            }
+        })
+    });
+    match (written, failure) {
+        (_, Some(e)) => Err(e),
+        (Err(e), None) => Err(e.into()),
+        (Ok(()), None) => Ok(()),
+    }
 }
 
 /// PEFT's adapter files of a LoRA checkpoint.
@@ -352,6 +418,7 @@ pub fn restore_zero(
     let mut out = crate::parallel::ZeroShard {
         exp_avg: vec![0.0; range.len()],
         exp_avg_sq: vec![0.0; range.len()],
+        master: None,
     };
     for q in 0..saved.world {
         let qr = q * saved.shard_len..(q + 1) * saved.shard_len;

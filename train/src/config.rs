@@ -269,6 +269,10 @@ pub struct RunSettings {
     /// Shard the Adam moments over the ranks of a distributed run (ZeRO-1).
     #[serde(default)]
     pub zero1: bool,
+    /// Components whose blocks keep only their inputs and are recomputed in backward
+    /// (`"vit"`, `"decoder"`): activation memory for compute, the gradients unchanged.
+    #[serde(default)]
+    pub activation_checkpointing: std::collections::BTreeSet<crate::recompute::Checkpointed>,
 }
 
 fn batch_default() -> usize {

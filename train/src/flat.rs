@@ -119,10 +119,16 @@ impl FlatLayout {
 
     /// The current weights in `range` (zeros in the padding).
     pub fn gather_weights(&self, params: &[Param], range: Range<usize>) -> Result<Vec<f32>> {
+        let tensors: Vec<&Tensor> = params.iter().map(|p| p.var.as_tensor()).collect();
+        self.gather_tensors(&tensors, range)
+    }
+
+    /// `tensors` (one per segment, in order) in `range` as f32 (zeros in the padding).
+    pub fn gather_tensors(&self, tensors: &[&Tensor], range: Range<usize>) -> Result<Vec<f32>> {
         let mut out = vec![0f32; range.len()];
         for (i, a, b) in self.pieces(range.clone()) {
             let s = &self.segments[i];
-            let w = params[i].var.as_tensor().flatten_all()?;
+            let w = tensors[i].flatten_all()?;
             let v: Vec<f32> = w
                 .narrow(0, a - s.offset, b - a)?
                 .to_dtype(DType::F32)?

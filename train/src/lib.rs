@@ -16,6 +16,7 @@ pub mod inspect;
 pub mod optim;
 pub mod parallel;
 pub mod plan;
+pub mod recompute;
 pub mod run;
 pub mod sources;
 pub mod synthetic;

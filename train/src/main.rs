@@ -266,6 +266,19 @@ fn plan(cli: &Sub) -> anyhow::Result<()> {
         "{} parameters ({} trained, {} in rank-{lora_rank} LoRA adapters); {} GPUs of {} GiB; one example of {} tokens, {} crops at a time",
         p.parameters, p.trained_parameters, p.lora_parameters, p.gpus, p.gpu_memory_gib, p.tokens_per_example, p.crops_per_example
     );
+    let recomputed: Vec<String> = p
+        .activation_checkpointing
+        .iter()
+        .map(|c| format!("{c:?}").to_lowercase())
+        .collect();
+    println!(
+        "activation checkpointing: {}",
+        if recomputed.is_empty() {
+            "none (set [run] activation_checkpointing = [\"vit\", \"decoder\"])".into()
+        } else {
+            recomputed.join(", ")
+        }
+    );
     println!("| scheme | weights | gradients | master weights | moments | activations | total GiB | fits |");
     println!("|---|---|---|---|---|---|---|---|");
     for s in &p.schemes {
@@ -310,8 +323,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         anyhow::bail!("--config is required");
     };
     let cfg = RunConfig::from_file(config)?;
-    let device = graspmolmo_model::default_device();
     let launch = graspmolmo_train::dist::detect(|k| std::env::var(k).ok())?;
+    // Each rank takes the GPU of its local rank (the CPU in a CPU build).
+    let device = graspmolmo_model::device_at(launch.local_rank);
     let comm = graspmolmo_train::dist::connect(&launch, &device)?;
     let lead = comm.rank() == 0;
     if lead || launch.world_size > 1 {
@@ -319,10 +333,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             "graspmolmo-train: {launch}; collectives: {}; device {:?}{}",
             comm.backend(),
             device,
-            if cfg.run.zero1 {
-                "; ZeRO-1 (Adam moments sharded)"
-            } else {
-                ""
+            match (
+                cfg.run.zero1,
+                cfg.run.precision.compute_dtype(&device) != candle_core::DType::F32
+                    && cfg.lora.is_none(),
+            ) {
+                (true, true) => "; ZeRO-1 (bf16 weights on every rank; f32 master weights and Adam moments sharded)",
+                (true, false) => "; ZeRO-1 (Adam moments sharded)",
+                _ => "",
             }
         );
     }

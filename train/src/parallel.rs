@@ -7,6 +7,8 @@
 //! arithmetic as the unsharded optimizer, so the weights are bit-equal), and the updated shards
 //! are all-gathered. Clipping uses global per-component norms in both.
 
+use candle_core::Tensor;
+
 use crate::batch::TrainExample;
 use crate::dist::Collective;
 use crate::flat::{clip_coefficients, FlatLayout};
@@ -14,11 +16,13 @@ use crate::optim::{AdamCoefficients, Optimizer};
 use crate::trainer::{local_gradients, LossSums, StepReport, TrainModel};
 use crate::{Result, TrainError};
 
-/// ZeRO-1 state of this rank: the Adam moments over its shard of the flat vector.
+/// ZeRO-1 state of this rank: the Adam moments over its shard of the flat vector, and, when the
+/// ranks hold half-precision weights, the f32 master weights of the shard.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ZeroShard {
     pub exp_avg: Vec<f32>,
     pub exp_avg_sq: Vec<f32>,
+    pub master: Option<Vec<f32>>,
 }
 
 /// The data-parallel step: the collectives, the flat layout, and the ZeRO-1 shard if sharded.
@@ -34,8 +38,63 @@ impl DataParallel {
         let zero = zero1.then(|| ZeroShard {
             exp_avg: vec![0.0; layout.shard_len()],
             exp_avg_sq: vec![0.0; layout.shard_len()],
+            master: None,
         });
         Self { comm, layout, zero }
+    }
+
+    /// Keeps this rank's shard of `masters` (f32, one per parameter in optimizer order) as the
+    /// ZeRO-1 master weights: the layout of half-precision weights on every rank.
+    pub fn keep_masters(&mut self, masters: &[Tensor]) -> Result<()> {
+        let range = self.layout.shard(self.rank());
+        let tensors: Vec<&Tensor> = masters.iter().collect();
+        let shard = self.layout.gather_tensors(&tensors, range)?;
+        match &mut self.zero {
+            Some(z) => z.master = Some(shard),
+            None => {
+                return Err(TrainError::Config(
+                    "master weight shards need run.zero1 = true".into(),
+                ))
+            }
+        }
+        Ok(())
+    }
+
+    /// Parameter `i`'s master weights in f32, assembled from the shards (a collective: every
+    /// rank calls it for the same `i`); the current weights where there are no shards.
+    pub fn gather_master(&self, optimizer: &Optimizer, i: usize) -> Result<Tensor> {
+        let seg = &self.layout.segments[i];
+        let w = optimizer.params[i].var.as_tensor();
+        let Some(Some(_)) = self.zero.as_ref().map(|z| z.master.as_ref()) else {
+            return Ok(w.to_dtype(candle_core::DType::F32)?);
+        };
+        let mut out = vec![0f32; seg.len];
+        for q in 0..self.world() {
+            let r = self.layout.shard(q);
+            let (a, b) = (seg.offset.max(r.start), (seg.offset + seg.len).min(r.end));
+            if a >= b {
+                continue;
+            }
+            let mut bytes = Vec::new();
+            if q == self.rank() {
+                let m = self.zero.as_ref().and_then(|z| z.master.as_ref());
+                let m = m.map(|m| &m[a - r.start..b - r.start]).unwrap_or_default();
+                bytes = m.iter().flat_map(|v| v.to_le_bytes()).collect();
+            }
+            self.comm.broadcast_bytes(&mut bytes, q)?;
+            if bytes.len() != 4 * (b - a) {
+                return Err(TrainError::Distributed(format!(
+                    "rank {q} sent {} bytes of {}'s master weights, not {}",
+                    bytes.len(),
+                    seg.name,
+                    4 * (b - a)
+                )));
+            }
+            for (k, c) in bytes.chunks_exact(4).enumerate() {
+                out[a - seg.offset + k] = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            }
+        }
+        Ok(Tensor::from_vec(out, w.shape(), &candle_core::Device::Cpu)?)
     }
 
     pub fn rank(&self) -> usize {
@@ -111,7 +170,15 @@ impl DataParallel {
                 self.comm.all_reduce_f64(&mut sq)?;
                 let (coefs, clip) = clip_coefficients(&sq, &optimizer.groups)?;
                 layout.scale(&mut shard, range.start, &coefs);
-                let mut w = layout.gather_weights(&optimizer.params, range.clone())?;
+                // The f32 weights of the shard: the masters when the ranks hold half precision.
+                let mut gathered;
+                let w: &mut Vec<f32> = match zero.master.as_mut() {
+                    Some(m) => m,
+                    None => {
+                        gathered = layout.gather_weights(&optimizer.params, range.clone())?;
+                        &mut gathered
+                    }
+                };
                 optimizer.step += 1;
                 for (i, a, b) in layout.pieces(range.clone()) {
                     if present[i] <= 0.0 {
@@ -132,7 +199,7 @@ impl DataParallel {
                     );
                 }
                 let mut full = vec![0f32; layout.padded];
-                self.comm.all_gather_f32(&w, &mut full)?;
+                self.comm.all_gather_f32(w, &mut full)?;
                 layout.scatter_weights(&optimizer.params, &full)?;
                 report.clip = clip;
             }

@@ -6,11 +6,13 @@
 //! Activations are those of one example (this trainer runs the examples of a step one at a
 //! time), stored in bf16: per decoder layer and token `6 H + 2 kv + 4 I + heads * seq` values,
 //! per ViT layer and patch `6 Hv + 4 Iv + heads_v * patches` (attention probabilities are
-//! materialised), plus the f32 logits of the target tokens.
+//! materialised), plus the f32 logits of the target tokens. A component with activation
+//! checkpointing keeps one hidden state per block instead, plus one block's activations.
 
 use serde::Serialize;
 
 use crate::config::RunConfig;
+use crate::recompute::{Checkpointed, Recompute};
 use crate::{Result, TrainError};
 
 const GIB: f64 = (1u64 << 30) as f64;
@@ -92,6 +94,8 @@ pub struct Plan {
     pub gpu_memory_gib: f64,
     pub tokens_per_example: usize,
     pub crops_per_example: usize,
+    /// Components whose blocks are recomputed (`[run] activation_checkpointing`).
+    pub activation_checkpointing: Vec<Checkpointed>,
     pub schemes: Vec<Scheme>,
 }
 
@@ -134,13 +138,28 @@ pub fn plan(cfg: &RunConfig, inputs: PlanInputs) -> Result<Plan> {
     let (h, layers, i) = (mc.hidden_size, mc.num_hidden_layers, mc.intermediate_size);
     let kv = mc.num_key_value_heads * mc.head_dim();
     let seq = inputs.tokens;
-    let decoder = layers * seq * (6 * h + 2 * kv + 4 * i + mc.num_attention_heads * seq);
+    // A recomputed component keeps each block's input and, in backward, one block's activations.
+    let ckpt = Recompute::of(&cfg.run.activation_checkpointing);
+    let stored = |on: bool, layers: usize, input: usize, per_layer: usize| match on {
+        true => layers * input + per_layer,
+        false => layers * per_layer,
+    };
+    let decoder = stored(
+        ckpt.decoder,
+        layers,
+        seq * h,
+        seq * (6 * h + 2 * kv + 4 * i + mc.num_attention_heads * seq),
+    );
     let v = &mc.vision;
     let patches = v.patches_per_crop() + 1;
-    let vision = v.image_num_layers
-        * inputs.crops
-        * patches
-        * (6 * v.image_emb_dim + 4 * v.image_mlp_dim + v.image_num_heads * patches);
+    let vision = stored(
+        ckpt.vit,
+        v.image_num_layers,
+        inputs.crops * patches * v.image_emb_dim,
+        inputs.crops
+            * patches
+            * (6 * v.image_emb_dim + 4 * v.image_mlp_dim + v.image_num_heads * patches),
+    );
     let activations =
         2.0 * (decoder + vision) as f64 + 4.0 * (inputs.target_tokens * mc.embedding_size) as f64;
     let (p, t, l, n) = (p as f64, t as f64, lora as f64, inputs.gpus as f64);
@@ -159,6 +178,7 @@ pub fn plan(cfg: &RunConfig, inputs: PlanInputs) -> Result<Plan> {
         gpu_memory_gib: inputs.gpu_memory_gib,
         tokens_per_example: inputs.tokens,
         crops_per_example: inputs.crops,
+        activation_checkpointing: cfg.run.activation_checkpointing.iter().copied().collect(),
         schemes: vec![
             scheme(
                 "ddp",

@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use graspmolmo_data::{Processor, ProcessorConfig};
 use graspmolmo_model::{GenerationConfig, ImageInputs};
 use serde::Serialize;
@@ -243,6 +243,7 @@ impl Run {
             )));
         }
         model.set_compute_dtype(cfg.run.precision.compute_dtype(device))?;
+        model.recompute = crate::recompute::Recompute::of(&cfg.run.activation_checkpointing);
         if let Some(l) = &cfg.lora {
             let saved = match &resume_dir {
                 Some(dir) => Some(checkpoint::read_adapters(dir, device)?),
@@ -250,6 +251,13 @@ impl Run {
             };
             model = model.with_lora(l, saved.as_ref())?;
         }
+        // ZeRO-1 with half-precision compute: every rank holds the trained weights in that
+        // precision, and only its shard of the f32 master weights (beside its moments).
+        let compute = model.compute_dtype();
+        let masters = match cfg.run.zero1 && compute != DType::F32 && cfg.lora.is_none() {
+            true => Some(model.hold_trained_in(compute)?),
+            false => None,
+        };
         let mut optimizer = Optimizer::new(model.trained.clone(), cfg.optim.groups(), schedule)?;
         let mut par = DataParallel::new(comm, cfg.run.zero1, &optimizer);
         let mut style_rng = SplitMix64(cfg.data.seed ^ 0x0057_171E);
@@ -274,6 +282,9 @@ impl Run {
                 truncate_metrics(&cfg.run.out.join("metrics.jsonl"), s.step)?;
             }
             tracing::info!("resuming from {} (step {})", dir.display(), s.step);
+        }
+        if let Some(m) = masters {
+            par.keep_masters(&m)?;
         }
         Ok(Self {
             cfg,

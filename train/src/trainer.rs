@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::TrainExample;
 use crate::optim::{ClipReport, Optimizer};
+use crate::recompute::{DecoderRun, Recompute, VitRun};
 use crate::{Result, TrainError};
 
 /// Which tensors are not trained.
@@ -72,6 +73,8 @@ pub struct TrainModel {
     frozen_compute: HashMap<String, Tensor>,
     /// LoRA: the adapters (then the only trained tensors) and their scale.
     pub lora: Option<Lora>,
+    /// Components whose blocks are recomputed in backward (activation checkpointing).
+    pub recompute: Recompute,
 }
 
 /// Low-rank adapters: for each target weight `W` [out, in], `A` [r, in] and `B` [out, r];
@@ -209,6 +212,7 @@ impl TrainModel {
             compute_dtype: DType::F32,
             frozen_compute: HashMap::new(),
             lora: None,
+            recompute: Recompute::default(),
         })
     }
 
@@ -320,6 +324,43 @@ impl TrainModel {
 
     pub fn compute_dtype(&self) -> DType {
         self.compute_dtype
+    }
+
+    /// ZeRO-1's layout with half-precision compute: the trained weights themselves become
+    /// `dtype` `Var`s (every rank holds these, and gradients arrive in `dtype`); their f32 values
+    /// before the cast, in `trained` order, are returned as the master weights, which only the
+    /// optimizer shards keep from now on.
+    pub fn hold_trained_in(&mut self, dtype: DType) -> Result<Vec<Tensor>> {
+        if self.lora.is_some() {
+            return Err(TrainError::Config(
+                "LoRA keeps its adapters in f32; run.zero1 with bf16 weights does not apply".into(),
+            ));
+        }
+        let mut masters = Vec::with_capacity(self.trained.len());
+        for (name, var) in self.trained.iter_mut() {
+            let master = var.as_tensor().clone();
+            let held = Var::from_tensor(&master.to_dtype(dtype)?)?;
+            self.weights.insert(name.clone(), held.as_tensor().clone());
+            *var = held;
+            masters.push(master);
+        }
+        // The step's and the evaluation's model over the held tensors (shared storage).
+        let map: HashMap<String, Tensor> = self
+            .weights
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let vb = candle_nn::VarBuilder::from_tensors(map, dtype, self.model.device());
+        self.model = Molmo::new(&self.config, vb)?;
+        self.set_compute_dtype(dtype)?;
+        Ok(masters)
+    }
+
+    /// Whether the trained `Var`s hold half-precision weights ([`Self::hold_trained_in`]).
+    pub fn holds_half_weights(&self) -> bool {
+        self.trained
+            .first()
+            .is_some_and(|(_, v)| v.as_tensor().dtype() != DType::F32)
     }
 
     /// For mixed precision, the model a step runs: built over `compute_dtype` casts of the master
@@ -485,12 +526,15 @@ fn random_init_std(config: &Config, name: &str, shape: &[usize]) -> Option<f64> 
 /// so the head weight gets `G^T h` and the hidden states `G W`, which is pushed through the rest
 /// of the model with the surrogate `sum(h * dh)`. Same values as the autograd of the composed
 /// loss, without the graph's zero-filled accumulators of [tokens, vocab] and [vocab, hidden].
+/// With `recompute`, the ViT's and/or the decoder's blocks keep only their inputs and are
+/// recomputed one at a time in backward ([`crate::recompute`]).
 pub fn example_gradients(
     model: &Molmo,
     head_master: Option<&Tensor>,
     ex: &TrainExample,
     z_loss_scale: f64,
     scale: f64,
+    recompute: Recompute,
 ) -> Result<ExampleGradients> {
     let _scope = AutogradScope::enter();
     let dev = model.device();
@@ -505,9 +549,25 @@ pub fn example_gradients(
             reason: "the example has no target tokens (empty target)".into(),
         });
     }
-    let image = model.encode_image(&ex.image_inputs()?)?;
+    let inputs = ex.image_inputs()?;
+    let vit_run = match recompute.vit {
+        true => Some(VitRun::forward(model, &inputs)?),
+        false => None,
+    };
+    let image =
+        model.encode_image_with(&inputs, vit_run.as_ref().map(|r| r.features.as_tensor()))?;
     let x = model.inject(&model.embed(std::slice::from_ref(&ex.input_ids))?, &image)?;
-    let (hidden, _) = model.decode_hidden(x, &mut model.new_cache(), false)?;
+    let (hidden, decoder_run) = if recompute.decoder {
+        let run = DecoderRun::forward(model, &x)?;
+        (model.final_norm(run.last.as_tensor())?, Some(run))
+    } else {
+        (
+            model
+                .decode_hidden(x.clone(), &mut model.new_cache(), false)?
+                .0,
+            None,
+        )
+    };
     let n = positions.len();
     let idx = Tensor::from_vec(positions.clone(), n, dev)?;
     let h = hidden.i(0)?.index_select(&idx, 0)?; // [n, hidden], in the graph
@@ -543,6 +603,12 @@ pub fn example_gradients(
     let dh = g.matmul(&wd)?.to_dtype(h.dtype())?;
     let surrogate = (&h * &dh)?.sum_all()?;
     let mut grads = surrogate.backward()?;
+    if let Some(run) = decoder_run {
+        run.backward(model, &x, &mut grads)?;
+    }
+    if let Some(run) = vit_run {
+        run.backward(model, &mut grads)?;
+    }
     if let Some(master) = head_master {
         let dw = g.t()?.matmul(&hd)?.to_dtype(master.dtype())?;
         let dw = match grads.get(master) {
@@ -654,14 +720,29 @@ pub fn local_gradients(
     let compute = cast.as_ref().unwrap_or(&model.model);
     let head = model.trained_head();
     for ex in batch {
-        let l = example_gradients(compute, head, ex, z_loss_scale, 1.0 / n_total)?;
+        let l = example_gradients(
+            compute,
+            head,
+            ex,
+            z_loss_scale,
+            1.0 / n_total,
+            model.recompute,
+        )?;
         sums.ce += l.ce_sum;
         sums.z += l.z_sum;
         sums.correct += l.correct;
         let e = sums.per_source.entry(ex.source).or_default();
         e.0 += l.ce_sum;
         e.1 += l.n_tokens;
-        let g = l.grads;
+        let mut g = l.grads;
+        if model.holds_half_weights() {
+            // Half-precision gradients are summed over the examples in f32, as the ranks' are.
+            for (_, v) in &model.trained {
+                if let Some(gi) = g.remove(v.as_tensor()) {
+                    g.insert(v.as_tensor(), gi.to_dtype(DType::F32)?);
+                }
+            }
+        }
         grads = Some(match grads {
             None => g,
             Some(mut acc) => {

@@ -2,7 +2,8 @@
 //! with global batch 2 equal 1 process bit for bit (batch 4 within 1e-6); ZeRO-1 equals the
 //! unsharded optimizer bit for bit after every step; a SIGKILLed rank ends the job with an error
 //! naming it, and the run resumes on 2 ranks bit for bit and on 1 rank within 1e-6; a 2-rank
-//! checkpoint loads for inference.
+//! checkpoint loads for inference; ZeRO-1 with bf16 weights on the ranks and f32 master shards
+//! equals one process's run of that layout bit for bit, and resumes bit for bit.
 #![cfg(feature = "mpi")]
 
 use std::path::{Path, PathBuf};
@@ -28,6 +29,19 @@ fn mpirun(np: usize) -> Command {
 }
 
 fn config(dir: &Path, name: &str, batch: usize, steps: u64, every: u64, zero1: bool) -> PathBuf {
+    config_with(dir, name, batch, steps, every, zero1, "")
+}
+
+/// [`config`] with more lines in `[run]`.
+fn config_with(
+    dir: &Path,
+    name: &str,
+    batch: usize,
+    steps: u64,
+    every: u64,
+    zero1: bool,
+    run_extra: &str,
+) -> PathBuf {
     let text = format!(
         r#"
 [model]
@@ -50,6 +64,7 @@ batch_size = {batch}
 checkpoint_every = {every}
 keep_last = 100
 zero1 = {zero1}
+{run_extra}
 "#,
         base = fixture("molmo-tiny").display(),
         out = dir.join(name).display(),
@@ -59,7 +74,8 @@ zero1 = {zero1}
     p
 }
 
-fn run_ok(mut c: Command) {
+/// Runs `c`, asserting success; its stderr.
+fn run_ok(mut c: Command) -> String {
     let o = c.output().unwrap();
     assert!(
         o.status.success(),
@@ -67,16 +83,17 @@ fn run_ok(mut c: Command) {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
+    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-fn train(np: usize, cfg: &Path, extra: &[&str]) {
+fn train(np: usize, cfg: &Path, extra: &[&str]) -> String {
     let mut c = if np == 1 {
         Command::new(bin())
     } else {
         mpirun(np)
     };
     c.arg("--config").arg(cfg).arg("--quiet").args(extra);
-    run_ok(c);
+    run_ok(c)
 }
 
 fn losses(out: &Path) -> Vec<(u64, f32)> {
@@ -175,6 +192,38 @@ fn two_ranks_equal_one_process_and_zero1_equals_the_unsharded_optimizer() {
         )
         .unwrap();
     assert!(!out.token_ids.is_empty());
+}
+
+/// ZeRO-1 in bf16: every rank holds bf16 weights and its shard of the f32 masters and moments;
+/// the checkpoints hold the masters gathered tensor by tensor.
+#[test]
+fn zero1_with_bf16_weights_equals_one_process_and_resumes_bit_for_bit() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let bf16 = "precision = \"bf16\"";
+    train(1, &config_with(d, "one", 2, 3, 1, true, bf16), &[]);
+    let log = train(2, &config_with(d, "two", 2, 3, 1, true, bf16), &[]);
+    assert!(log.contains("bf16 weights on every rank"), "{log}");
+    assert_eq!(losses(&d.join("one")), losses(&d.join("two")));
+    for step in 1..=3 {
+        let one = weights(&d.join("one"), step);
+        assert_eq!(one, weights(&d.join("two"), step), "step {step}");
+    }
+    // The masters moved off their bf16 values: the file holds f32 weights, not bf16 casts.
+    let w = weights(&d.join("two"), 3);
+    let off_grid = w
+        .values()
+        .flatten()
+        .filter(|v| half::bf16::from_f32(**v).to_f32() != **v)
+        .count();
+    assert!(off_grid > 0, "every saved weight is a bf16 value");
+    // Killed after step 2 (here: stopped), resumed on 2 ranks: step 3 bit for bit.
+    let cfg = config_with(d, "resumed", 2, 3, 1, true, bf16);
+    train(2, &cfg, &["--max-steps", "2"]);
+    train(2, &cfg, &["--resume", d.join("resumed").to_str().unwrap()]);
+    assert_eq!(losses(&d.join("two")), losses(&d.join("resumed")));
+    assert_eq!(weights(&d.join("two"), 3), weights(&d.join("resumed"), 3));
 }
 
 /// The PIDs of the processes of an `mpirun` whose environment gives them `rank`.

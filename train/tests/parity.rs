@@ -1,11 +1,12 @@
 //! One optimizer step of `molmo-tiny/` against the original Molmo training code
 //! (`molmo-train/`): our tokenization and collation of the two examples equal the stored batch;
 //! the loss, every gradient, the per-component norms and the parameters after AdamW match within
-//! the fixture README's tolerances; the group of every weight equals the fixture's.
+//! the fixture README's tolerances; the group of every weight equals the fixture's. The step runs
+//! on the CPU, or on the GPU `GRASPMOLMO_TEST_DEVICE` names (`scripts/gpu-check.sh`).
 
 use candle_core::Device;
 use graspmolmo_data::Processor;
-use graspmolmo_tests::{f32s, fixture, i64s, load_safetensors as load, read_json};
+use graspmolmo_tests::{f32s, fixture, i64s, load_safetensors as load, read_json, test_device};
 use graspmolmo_train::batch::{collate, tokenize_with, TrainExample};
 use graspmolmo_train::data::{Example, ImageSource, Message};
 use graspmolmo_train::optim::{group_name, Component, GroupConfig, Optimizer, Schedule};
@@ -20,8 +21,9 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
 }
 
-/// The batch rows as unpadded examples, from the stored tensors and the preprocess fixtures.
-fn fixture_examples(meta: &serde_json::Value) -> Vec<TrainExample> {
+/// The batch rows as unpadded examples on `device`, from the stored tensors and the preprocess
+/// fixtures.
+fn fixture_examples(meta: &serde_json::Value, device: &Device) -> Vec<TrainExample> {
     let b = load("molmo-train/batch.safetensors");
     let ids = i64s(&b["input_ids"]);
     let labels = i64s(&b["labels"]);
@@ -44,8 +46,8 @@ fn fixture_examples(meta: &serde_json::Value) -> Vec<TrainExample> {
                 input_ids: row(&ids).into_iter().map(|v| v as u32).collect(),
                 labels: row(&labels).into_iter().map(|v| v as u32).collect(),
                 loss_mask: masks[i * l..i * l + n].to_vec(),
-                images: pre["images"].clone(),
-                image_masks: pre["image_masks"].clone(),
+                images: pre["images"].to_device(device).unwrap(),
+                image_masks: pre["image_masks"].to_device(device).unwrap(),
                 image_input_idx: idx[i * t * pooled..i * t * pooled + n_crops * pooled].to_vec(),
                 n_crops,
             }
@@ -96,7 +98,7 @@ fn our_tokenization_and_collation_equal_the_stored_batch() {
         assert_eq!(f32s(t), f32s(&b[name]), "{name}");
     }
     // Images: row i = the preprocess fixture's crops, then -1 crops.
-    let ex = fixture_examples(&meta);
+    let ex = fixture_examples(&meta, &Device::Cpu);
     for (i, e) in ex.iter().enumerate() {
         let ours = f32s(
             &batch
@@ -129,9 +131,9 @@ fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
     let meta = read_json("molmo-train/batch.json");
     let loss_ref = read_json("molmo-train/loss.json");
     let adamw = read_json("molmo-train/adamw.json");
-    let examples = fixture_examples(&meta);
-    let model =
-        TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &Device::Cpu).unwrap();
+    let device = test_device();
+    let examples = fixture_examples(&meta, &device);
+    let model = TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &device).unwrap();
     let z_scale = loss_ref["z_loss_scale"].as_f64().unwrap();
     let (grads, report) = batch_gradients(&model, &examples, z_scale).unwrap();
 
@@ -290,9 +292,10 @@ fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
 fn bf16_compute_gives_f32_gradients_close_to_the_reference() {
     let meta = read_json("molmo-train/batch.json");
     let loss_ref = read_json("molmo-train/loss.json");
-    let examples = fixture_examples(&meta);
+    let device = test_device();
+    let examples = fixture_examples(&meta, &device);
     let mut model =
-        TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &Device::Cpu).unwrap();
+        TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &device).unwrap();
     model.set_compute_dtype(candle_core::DType::BF16).unwrap();
     let z_scale = loss_ref["z_loss_scale"].as_f64().unwrap();
     let (grads, report) = batch_gradients(&model, &examples, z_scale).unwrap();
@@ -339,4 +342,64 @@ fn bf16_compute_gives_f32_gradients_close_to_the_reference() {
         let r = (d / n).sqrt();
         assert!(r <= 0.3, "{c}: relative L2 error of the bf16 gradients {r}");
     }
+}
+
+/// Activation checkpointing (the ViT's and the decoder's blocks recomputed in backward, each
+/// switch on its own and both) gives the loss and every gradient of the whole graph.
+#[test]
+fn recomputed_blocks_give_the_gradients_of_the_whole_graph() {
+    use graspmolmo_train::recompute::Recompute;
+    let meta = read_json("molmo-train/batch.json");
+    let z_scale = read_json("molmo-train/loss.json")["z_loss_scale"]
+        .as_f64()
+        .unwrap();
+    // Gradients that are zero in exact arithmetic (the keys' biases) are rounding noise.
+    let zero_keys: Vec<String> = read_json("molmo-train/adamw.json")["zero_in_exact_arithmetic"]
+        ["names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let device = test_device();
+    let examples = fixture_examples(&meta, &device);
+    let mut model =
+        TrainModel::from_dir(&fixture("molmo-tiny"), &FreezeSpec::none(), &device).unwrap();
+    let (base, base_report) = batch_gradients(&model, &examples, z_scale).unwrap();
+    let mut bit_equal = Vec::new();
+    for (vit, decoder) in [(true, false), (false, true), (true, true)] {
+        model.recompute = Recompute { vit, decoder };
+        let (grads, report) = batch_gradients(&model, &examples, z_scale).unwrap();
+        assert_eq!(
+            report.total_loss, base_report.total_loss,
+            "vit {vit} decoder {decoder}"
+        );
+        let mut same = true;
+        for (name, var) in &model.trained {
+            let want = base.get(var.as_tensor()).map(f32s);
+            let ours = grads.get(var.as_tensor()).map(f32s);
+            let (want, ours) = match (want, ours) {
+                (Some(w), Some(o)) => (w, o),
+                (None, None) => continue, // a block that never runs (after the last selected)
+                _ => {
+                    panic!("{name}: a gradient with one setting only (vit {vit} decoder {decoder})")
+                }
+            };
+            let d = max_diff(&ours, &want);
+            let scale = match zero_keys.contains(name) {
+                true => 1e-1, // |g| <= 1e-7 either way
+                false => max_abs(&want).max(f32::MIN_POSITIVE),
+            };
+            assert!(
+                d <= 1e-6 * scale,
+                "{name} (vit {vit} decoder {decoder}): max |diff| {d:e}"
+            );
+            if d != 0.0 && !zero_keys.contains(name) {
+                eprintln!("vit {vit} decoder {decoder}: {name} differs by {d:e}");
+            }
+            same &= d == 0.0;
+        }
+        bit_equal.push(same);
+    }
+    eprintln!("bit-equal gradients (vit, decoder, both): {bit_equal:?}");
 }

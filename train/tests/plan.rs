@@ -56,4 +56,33 @@ fn molmo_7b_on_64_gpus_fits_with_zero1_not_with_plain_ddp() {
         + ddp["master_weights"].as_f64().unwrap()
         + ddp["moments"].as_f64().unwrap();
     assert_eq!(state, 14.0 * t);
+
+    // Recomputing the ViT's and the decoder's blocks keeps one hidden state per block.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &cfg,
+        format!("{text}activation_checkpointing = [\"vit\", \"decoder\"]\n"),
+    )
+    .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
+        .args([
+            "plan",
+            "--gpus",
+            "64",
+            "--gpu-memory",
+            "80",
+            "--json",
+            "--config",
+        ])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let q: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        q["activation_checkpointing"],
+        serde_json::json!(["vit", "decoder"])
+    );
+    let act = |p: &serde_json::Value| p["schemes"][1]["terms"]["activations"].as_f64().unwrap();
+    assert!(act(&q) < act(&p) / 4.0, "{} vs {}", act(&q), act(&p));
 }

@@ -303,3 +303,173 @@ impl SimpleBackend for Checkpoint {
         self.tensors.contains_key(name)
     }
 }
+
+/// A tensor a streamed safetensors file will hold.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SafetensorsEntry {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+}
+
+fn safetensors_dtype(dtype: DType) -> Option<&'static str> {
+    Some(match dtype {
+        DType::F32 => "F32",
+        DType::BF16 => "BF16",
+        DType::F16 => "F16",
+        _ => return None,
+    })
+}
+
+/// Writes a safetensors file whose header lists `entries`, asking `produce(i)` for entry `i`'s
+/// tensor only when its bytes are written: one tensor in memory at a time (a checkpoint gathered
+/// tensor by tensor from the ranks). Atomic: a temp file beside `path`, renamed when complete.
+pub fn write_safetensors_streaming(
+    path: &Path,
+    entries: &[SafetensorsEntry],
+    mut produce: impl FnMut(usize) -> Result<Tensor>,
+) -> Result<()> {
+    use std::io::Write;
+    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let bad = |reason: String| WeightsError::Corrupt {
+        path: tmp.clone(),
+        reason,
+    };
+    let result = (|| -> Result<()> {
+        let io = |source| WeightsError::Io {
+            path: tmp.clone(),
+            source,
+        };
+        let mut header = serde_json::Map::new();
+        let mut offset = 0usize;
+        for e in entries {
+            let dtype = safetensors_dtype(e.dtype).ok_or_else(|| {
+                bad(format!(
+                    "tensor {}: dtype {:?} not written",
+                    e.name, e.dtype
+                ))
+            })?;
+            let size = e.shape.iter().product::<usize>() * e.dtype.size_in_bytes();
+            header.insert(
+                e.name.clone(),
+                serde_json::json!({"dtype": dtype, "shape": e.shape, "data_offsets": [offset, offset + size]}),
+            );
+            offset += size;
+        }
+        header.insert("__metadata__".into(), serde_json::json!({"format": "pt"}));
+        let mut json = serde_json::to_vec(&header).map_err(|e| bad(e.to_string()))?;
+        // The data starts 8-byte aligned, as the safetensors writer pads its header.
+        json.resize(json.len().div_ceil(8) * 8, b' ');
+        let mut w = std::io::BufWriter::new(File::create(&tmp).map_err(io)?);
+        w.write_all(&(json.len() as u64).to_le_bytes())
+            .map_err(io)?;
+        w.write_all(&json).map_err(io)?;
+        for (i, e) in entries.iter().enumerate() {
+            let t = produce(i)?;
+            if t.dtype() != e.dtype || t.dims() != e.shape.as_slice() {
+                return Err(bad(format!(
+                    "tensor {}: produced {:?} {:?}, the header says {:?} {:?}",
+                    e.name,
+                    t.dtype(),
+                    t.dims(),
+                    e.dtype,
+                    e.shape
+                )));
+            }
+            let tensor_err = |source| WeightsError::Tensor {
+                name: e.name.clone(),
+                source,
+            };
+            let flat = t.flatten_all().map_err(tensor_err)?;
+            let bytes: Vec<u8> = match e.dtype {
+                DType::F32 => flat
+                    .to_vec1::<f32>()
+                    .map_err(tensor_err)?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                DType::BF16 => flat
+                    .to_vec1::<half::bf16>()
+                    .map_err(tensor_err)?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                _ => flat
+                    .to_vec1::<half::f16>()
+                    .map_err(tensor_err)?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            };
+            w.write_all(&bytes).map_err(io)?;
+        }
+        let f = w.into_inner().map_err(|e| io(e.into_error()))?;
+        f.sync_all().map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(|source| WeightsError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+#[cfg(test)]
+mod streaming_tests {
+    use super::*;
+
+    #[test]
+    fn a_streamed_file_reads_back_and_a_bad_tensor_leaves_no_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        let a = Tensor::arange(0f32, 6.0, &Device::Cpu)
+            .unwrap()
+            .reshape((2, 3))
+            .unwrap();
+        let b = Tensor::new(&[1.5f32, -2.0, 3.25], &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::BF16)
+            .unwrap();
+        let entries = [
+            SafetensorsEntry {
+                name: "z.weight".into(),
+                dtype: DType::F32,
+                shape: vec![2, 3],
+            },
+            SafetensorsEntry {
+                name: "a.bias".into(),
+                dtype: DType::BF16,
+                shape: vec![3],
+            },
+        ];
+        let tensors = [a.clone(), b.clone()];
+        write_safetensors_streaming(&path, &entries, |i| Ok(tensors[i].clone())).unwrap();
+        let back = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        assert_eq!(
+            back["z.weight"].to_vec2::<f32>().unwrap(),
+            a.to_vec2::<f32>().unwrap()
+        );
+        assert_eq!(back["a.bias"].dtype(), DType::BF16);
+        assert_eq!(
+            back["a.bias"]
+                .to_dtype(DType::F32)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+            vec![1.5, -2.0, 3.25]
+        );
+        let other = dir.path().join("other.safetensors");
+        let e = write_safetensors_streaming(&other, &entries, |_| Ok(a.clone())).unwrap_err();
+        assert!(e.to_string().contains("a.bias"), "{e}");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            1,
+            "no partial file left"
+        );
+    }
+}

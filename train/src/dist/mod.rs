@@ -1,10 +1,13 @@
 //! Distributed training: how the job was launched (torchrun, Slurm, MPI, or a single process),
 //! and the collectives the data-parallel step needs behind one small interface, with existing
-//! engines underneath: MPI over Debian's Open MPI for CPU runs (feature `mpi`). No collective
-//! algorithm is written here.
+//! engines underneath: MPI over Debian's Open MPI for CPU runs (feature `mpi`), NCCL on the GPU
+//! (feature `nccl`, its unique id shared over MPI or TCP). No collective algorithm is written here.
 
 #[cfg(feature = "mpi")]
 mod mpi_comm;
+#[cfg(feature = "nccl")]
+mod nccl_comm;
+pub mod rendezvous;
 
 use serde::Serialize;
 
@@ -25,7 +28,7 @@ pub trait Collective {
     /// `root`'s bytes on every rank (the length travels first).
     fn broadcast_bytes(&self, buf: &mut Vec<u8>, root: usize) -> Result<()>;
     fn barrier(&self) -> Result<()>;
-    /// What carries the collectives (`single`, `mpi`).
+    /// What carries the collectives (`single`, `mpi`, `nccl`).
     fn backend(&self) -> &'static str;
 }
 
@@ -214,15 +217,19 @@ pub fn detect(get: impl Fn(&str) -> Option<String>) -> Result<Launch> {
 }
 
 /// The collectives for a launch on `device`: one process needs none; CPU runs of several go
-/// over MPI (launched by `mpirun`, built with the `mpi` feature).
+/// over MPI (launched by `mpirun`, built with the `mpi` feature), CUDA runs over NCCL (any
+/// launcher, built with the `nccl` feature).
 pub fn connect(launch: &Launch, device: &candle_core::Device) -> Result<Box<dyn Collective>> {
     if launch.world_size == 1 {
         return Ok(Box::new(SingleProcess));
     }
+    if device.is_cuda() {
+        return nccl_collective(launch, device);
+    }
     if !device.is_cpu() {
         return Err(TrainError::Distributed(format!(
-            "{launch}: GPU runs of several processes need NCCL, which this build does not have yet \
-             (CPU runs of several processes go over MPI)"
+            "{launch}: runs of several processes on {device:?} are not supported (NCCL on CUDA, \
+             MPI on the CPU)"
         )));
     }
     match launch.launcher {
@@ -252,6 +259,21 @@ fn mpi_collective(launch: &Launch) -> Result<Box<dyn Collective>> {
     Err(TrainError::Distributed(format!(
         "{launch}: this graspmolmo-train was built without MPI; rebuild with `--features mpi` \
          (needs Open MPI: apt-get install libopenmpi-dev openmpi-bin libclang-dev)"
+    )))
+}
+
+#[cfg(feature = "nccl")]
+fn nccl_collective(launch: &Launch, device: &candle_core::Device) -> Result<Box<dyn Collective>> {
+    Ok(Box::new(nccl_comm::NcclCollective::connect(
+        launch, device,
+    )?))
+}
+
+#[cfg(not(feature = "nccl"))]
+fn nccl_collective(launch: &Launch, _: &candle_core::Device) -> Result<Box<dyn Collective>> {
+    Err(TrainError::Distributed(format!(
+        "{launch}: GPU runs of several processes go over NCCL; this graspmolmo-train was built \
+         without it: rebuild with `--features nccl` (see README, GPU builds)"
     )))
 }
 
