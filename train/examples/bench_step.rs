@@ -3,8 +3,9 @@
 //! (decoder 896 x 24 layers, full ViT-L/14-336), one GraspMolmo-style example of a 640x480 image
 //! (7 crops; the mid-size step needs more than 24 GiB there) or, with `small`, of a 64x48 one.
 //! `recompute` recomputes the ViT's and the decoder's blocks in backward (activation
-//! checkpointing): compare the peak RSS of two runs.
-//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs] [small] [recompute]
+//! checkpointing); `grads` times the gradients only (no clipping, no AdamW and its moments), so
+//! that peak RSS shows the weights, the gradients and the activations.
+//!   cargo run --release -p graspmolmo-train --example bench_step -- [tiny|mid|both] [runs] [small] [recompute] [grads] [purge]
 
 use std::time::Instant;
 
@@ -12,14 +13,20 @@ use graspmolmo_data::{Processor, RgbImage};
 use graspmolmo_train::batch::tokenize_with;
 use graspmolmo_train::data::{Example, ImageSource, Message};
 use graspmolmo_train::optim::Optimizer;
-use graspmolmo_train::trainer::{train_step, FreezeSpec, TrainModel};
+use graspmolmo_train::trainer::{batch_gradients, train_step, FreezeSpec, TrainModel};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> anyhow::Result<()> {
-    graspmolmo_model::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
+    // `purge`: freed memory goes back to the OS at once, so that peak RSS is the peak of live
+    // memory (by default mimalloc keeps it for reuse, which is faster but adds fragmentation).
+    if args.iter().skip(3).any(|s| s == "purge") {
+        graspmolmo_model::purge_freed_memory_after(0);
+    } else {
+        graspmolmo_model::keep_freed_memory();
+    }
     let which = args.get(1).map_or("both", String::as_str);
     let runs: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -28,6 +35,7 @@ fn main() -> anyhow::Result<()> {
     // The GraspMolmo-sized 640x480 image (7 crops) or, with `small`, a 64x48 one (2 crops).
     let small = args.iter().skip(3).any(|s| s == "small");
     let recompute = args.iter().skip(3).any(|s| s == "recompute");
+    let grads_only = args.iter().skip(3).any(|s| s == "grads");
     let image_name = if small {
         "img_64x48.png"
     } else {
@@ -63,6 +71,12 @@ fn main() -> anyhow::Result<()> {
         if recompute {
             model.recompute = graspmolmo_train::recompute::Recompute::all();
         }
+        if let Some(b) = graspmolmo_infer::bench::peak_rss_bytes() {
+            eprintln!(
+                "{name}: peak RSS after building the model {:.2} GiB",
+                b as f64 / (1u64 << 30) as f64
+            );
+        }
         let n_params: usize = model
             .trained
             .iter()
@@ -79,7 +93,21 @@ fn main() -> anyhow::Result<()> {
         let mut times = vec![];
         for _ in 0..runs.max(1) {
             let t = Instant::now();
-            train_step(&model, &mut opt, std::slice::from_ref(&ex), 1e-4)?;
+            if grads_only {
+                let (g, _) = batch_gradients(&model, std::slice::from_ref(&ex), 1e-4)?;
+                let bytes: usize = g
+                    .get_ids()
+                    .filter_map(|id| g.get_id(*id))
+                    .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+                    .sum();
+                eprintln!(
+                    "{name}: gradients held {:.2} GiB in {} tensors",
+                    bytes as f64 / (1u64 << 30) as f64,
+                    g.get_ids().count()
+                );
+            } else {
+                train_step(&model, &mut opt, std::slice::from_ref(&ex), 1e-4)?;
+            }
             times.push(t.elapsed().as_secs_f64());
         }
         times.sort_by(f64::total_cmp);
@@ -88,7 +116,9 @@ fn main() -> anyhow::Result<()> {
             format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
         });
         println!(
-            "| {name} | {:.1} M | {} | {med:.2} s | {:.0} | {rss} |",
+            "| {name}{}{} | {:.1} M | {} | {med:.2} s | {:.0} | {rss} |",
+            if recompute { ", recompute" } else { "" },
+            if grads_only { ", gradients only" } else { "" },
             n_params as f64 / 1e6,
             ex.input_ids.len(),
             ex.input_ids.len() as f64 / med

@@ -5,6 +5,25 @@ use std::process::Command;
 
 use graspmolmo_tests::{fixture, read_json};
 
+/// `graspmolmo-train plan --json` of `cfg` on 64 GPUs of 80 GB.
+fn plan_json(cfg: &std::path::Path) -> serde_json::Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
+        .args([
+            "plan",
+            "--gpus",
+            "64",
+            "--gpu-memory",
+            "80",
+            "--json",
+            "--config",
+        ])
+        .arg(cfg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
 #[test]
 fn molmo_7b_on_64_gpus_fits_with_zero1_not_with_plain_ddp() {
     let dir = tempfile::tempdir().unwrap();
@@ -18,21 +37,7 @@ fn molmo_7b_on_64_gpus_fits_with_zero1_not_with_plain_ddp() {
         ),
     )
     .unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
-        .args([
-            "plan",
-            "--gpus",
-            "64",
-            "--gpu-memory",
-            "80",
-            "--json",
-            "--config",
-        ])
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let p: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let p = plan_json(&cfg);
     let released = read_json("molmo-7b-d/weight_names.json");
     assert_eq!(p["parameters"], released["total_parameters"]);
     let fits = |s: &str| {
@@ -64,21 +69,7 @@ fn molmo_7b_on_64_gpus_fits_with_zero1_not_with_plain_ddp() {
         format!("{text}activation_checkpointing = [\"vit\", \"decoder\"]\n"),
     )
     .unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
-        .args([
-            "plan",
-            "--gpus",
-            "64",
-            "--gpu-memory",
-            "80",
-            "--json",
-            "--config",
-        ])
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let q: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let q = plan_json(&cfg);
     assert_eq!(
         q["activation_checkpointing"],
         serde_json::json!(["vit", "decoder"])

@@ -330,17 +330,13 @@ pub fn write_safetensors_streaming(
     mut produce: impl FnMut(usize) -> Result<Tensor>,
 ) -> Result<()> {
     use std::io::Write;
-    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let bad = |reason: String| WeightsError::Corrupt {
-        path: tmp.clone(),
-        reason,
-    };
-    let result = (|| -> Result<()> {
+    crate::fsutil::write_atomic_with(path, |w, tmp| {
+        let bad = |reason: String| WeightsError::Corrupt {
+            path: tmp.to_path_buf(),
+            reason,
+        };
         let io = |source| WeightsError::Io {
-            path: tmp.clone(),
+            path: tmp.to_path_buf(),
             source,
         };
         let mut header = serde_json::Map::new();
@@ -363,7 +359,6 @@ pub fn write_safetensors_streaming(
         let mut json = serde_json::to_vec(&header).map_err(|e| bad(e.to_string()))?;
         // The data starts 8-byte aligned, as the safetensors writer pads its header.
         json.resize(json.len().div_ceil(8) * 8, b' ');
-        let mut w = std::io::BufWriter::new(File::create(&tmp).map_err(io)?);
         w.write_all(&(json.len() as u64).to_le_bytes())
             .map_err(io)?;
         w.write_all(&json).map_err(io)?;
@@ -406,17 +401,8 @@ pub fn write_safetensors_streaming(
             };
             w.write_all(&bytes).map_err(io)?;
         }
-        let f = w.into_inner().map_err(|e| io(e.into_error()))?;
-        f.sync_all().map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(|source| WeightsError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+        Ok(())
+    })
 }
 
 #[cfg(test)]

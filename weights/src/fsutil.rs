@@ -14,6 +14,38 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// Writes `path` atomically through `fill`, which gets a buffered writer on a temp file beside it
+/// and the temp file's path (for its errors); the file is fsynced and renamed into place only
+/// when `fill` succeeds, and removed otherwise.
+pub fn write_atomic_with(
+    path: &Path,
+    fill: impl FnOnce(&mut std::io::BufWriter<std::fs::File>, &Path) -> Result<()>,
+) -> Result<()> {
+    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let result = (|| -> Result<()> {
+        let io = |source| WeightsError::Io {
+            path: tmp.clone(),
+            source,
+        };
+        let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
+        fill(&mut w, &tmp)?;
+        let file = w.into_inner().map_err(|e| io(e.into_error()))?;
+        file.sync_all().map_err(io)?;
+        drop(file);
+        std::fs::rename(&tmp, path).map_err(|source| WeightsError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
 /// Streams `reader` into `path` atomically, with a progress bar on stderr labelled `label`
 /// (`len` bytes expected when known). With `sha256`, the content must hash to it (lower-case
 /// hex) or nothing is written. Returns the number of bytes written.

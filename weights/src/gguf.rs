@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Write};
+use std::io::{BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -241,16 +241,11 @@ pub fn write_streaming(
     entries: &[GgufEntry],
     mut produce: impl FnMut(usize) -> Result<Arc<QTensor>>,
 ) -> Result<()> {
-    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let result = (|| -> Result<()> {
+    crate::fsutil::write_atomic_with(path, |w, tmp| {
         let io = |source| WeightsError::Io {
-            path: tmp.clone(),
+            path: tmp.to_path_buf(),
             source,
         };
-        let mut w = BufWriter::new(File::create(&tmp).map_err(io)?);
         let mut header = Vec::new();
         let string = |out: &mut Vec<u8>, s: &str| {
             out.extend((s.len() as u64).to_le_bytes());
@@ -275,7 +270,7 @@ pub fn write_streaming(
             }
             header.extend(type_id(e.dtype).to_le_bytes());
             header.extend((offset as u64).to_le_bytes());
-            let size = e.bytes(&tmp)?;
+            let size = e.bytes(tmp)?;
             sizes.push(size);
             offset += size + padding(size);
         }
@@ -285,7 +280,7 @@ pub fn write_streaming(
             let t = produce(i)?;
             if t.dtype() != e.dtype || t.shape().dims() != e.shape.as_slice() {
                 return Err(bad(
-                    &tmp,
+                    tmp,
                     format!(
                         "tensor {}: produced {:?} {:?}, the header says {:?} {:?}",
                         e.name,
@@ -302,7 +297,7 @@ pub fn write_streaming(
             })?;
             if data.len() != size {
                 return Err(bad(
-                    &tmp,
+                    tmp,
                     format!("tensor {}: {} bytes, expected {size}", e.name, data.len()),
                 ));
             }
@@ -310,18 +305,8 @@ pub fn write_streaming(
             w.write_all(&[0u8; ALIGNMENT][..padding(size)])
                 .map_err(io)?;
         }
-        let file = w.into_inner().map_err(|e| io(e.into_error()))?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        std::fs::rename(&tmp, path).map_err(|source| WeightsError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+        Ok(())
+    })
 }
 
 #[cfg(test)]
