@@ -4,14 +4,17 @@
 # CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
 # links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
 # and a driver stub. Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). `.ci/run` runs it
-# with --no-link (cold: ~7 min on 2 cores, most of it nvcc on candle's kernels; a link build
-# compiles the workspace once more).
+# with --no-link (cold: ~8 min on 2 cores, most of it nvcc on candle's kernels, ~1-2 min once
+# its target folder is cached; a link build compiles the workspace once more).
 #   scripts/cuda-check.sh [--no-link]   # CUDA_COMPUTE_CAP=80 ... for PTX that newer GPUs JIT
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/cuda-env.sh
 source scripts/cuda-env.sh
 set -euo pipefail
+# Its own target folder beside the toolkit cache: the kernels' nvcc build (most of a cold check)
+# is kept between runs and clones on this machine, and the CPU build's target/ is left alone.
+export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-$venv/target}"
 cargo check --locked --workspace --all-targets \
     --features graspmolmo-model/cuda,graspmolmo-train/nccl
 if [ "${1:-}" = "--no-link" ]; then
@@ -21,6 +24,6 @@ fi
 cargo build --locked -p graspmolmo-infer --features graspmolmo-model/cuda --bin graspmolmo
 cargo build --locked -p graspmolmo-train --features nccl --bin graspmolmo-train
 for bin in graspmolmo graspmolmo-train; do
-    ldd "target/debug/$bin" | grep -E "libcuda|libcublas|libcurand|libnvrtc|libnccl" || true
+    ldd "$CARGO_TARGET_DIR/debug/$bin" | grep -E "libcuda|libcublas|libcurand|libnvrtc|libnccl" || true
 done
 echo "cuda-check: ok (compiled and linked; running needs a GPU and its driver's libcuda.so.1)"

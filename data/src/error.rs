@@ -41,4 +41,7 @@ pub enum DataError {
     Dataset { path: PathBuf, reason: String },
     #[error("preprocessor config {path}: {reason}")]
     ProcessorConfig { path: PathBuf, reason: String },
+    /// Data generation: an asset or a grasp set that cannot be built.
+    #[error("data generation: {0}")]
+    Datagen(String),
 }

@@ -99,6 +99,38 @@ impl HandCollisionModel {
             .map(|i| NAMES[i])
     }
 
+    /// True when a box of the hand placed at `grasp` touches the surface of `mesh` (given in
+    /// frame `F`): exact, through parry3d's intersection test (a hand wholly inside a closed
+    /// mesh does not touch its surface; [`Self::count_inside`] on interior points covers that).
+    pub fn touches_mesh<F>(
+        &self,
+        grasp: &Transform<F, Grasp>,
+        mesh: &parry3d::shape::TriMesh,
+    ) -> bool {
+        let r = grasp.rotation();
+        let t = grasp.translation();
+        let m = parry3d::na::Matrix3::new(
+            r[0][0] as f32,
+            r[0][1] as f32,
+            r[0][2] as f32,
+            r[1][0] as f32,
+            r[1][1] as f32,
+            r[1][2] as f32,
+            r[2][0] as f32,
+            r[2][1] as f32,
+            r[2][2] as f32,
+        );
+        let rotation = parry3d::na::UnitQuaternion::from_matrix(&m);
+        let pose = Isometry::from_parts(
+            parry3d::na::Translation3::new(t[0] as f32, t[1] as f32, t[2] as f32),
+            rotation,
+        );
+        self.boxes.iter().any(|(b, iso)| {
+            parry3d::query::intersection_test(&(pose * iso), b, &Isometry::identity(), mesh)
+                .unwrap_or(true)
+        })
+    }
+
     /// Number of `points` (in frame `F`) inside the hand placed at `grasp`.
     pub fn count_inside<'a, F>(
         &self,

@@ -4,6 +4,7 @@
 //! and the readers of the released datasets (PRISM, TaskGrasp-Image).
 
 pub mod cloud;
+pub mod datagen;
 pub mod datasets;
 pub mod error;
 pub mod formatter;

@@ -71,6 +71,9 @@ enum Command {
     /// --model like the original.
     #[command(after_help = EXIT_CODES)]
     Quantize(cli::quantize::QuantizeCmd),
+    /// PRISM data generation (so far: `datagen assets`, the procedural asset library).
+    #[command(subcommand)]
+    Datagen(cli::datagen::DatagenCommand),
     /// Benchmarks, printed as tables.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -110,6 +113,7 @@ fn run(command: Command) -> anyhow::Result<u8> {
         Command::Match(c) => c.run(),
         Command::Serve(c) => c.run(),
         Command::Quantize(c) => c.run(),
+        Command::Datagen(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::Eval(c) => c.run(),
     }

@@ -425,3 +425,47 @@ fn write_model_streams_every_tensor_in_the_requested_dtype() {
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("graspmolmo quantize"), "{err}");
 }
+
+/// `datagen assets` writes the procedural asset library: one JSON line per object, its mesh,
+/// ACRONYM file and annotations on disk.
+#[test]
+fn datagen_assets_writes_the_procedural_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = bin()
+        .args([
+            "datagen",
+            "assets",
+            "--candidates",
+            "400",
+            "--grasps",
+            "10",
+            "--json",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 8);
+    for r in &rows {
+        assert!(r["grasps"].as_u64().unwrap() > 0, "{r}");
+        assert!(Path::new(r["h5"].as_str().unwrap()).is_file(), "{r}");
+        let cat = r["category"].as_str().unwrap();
+        assert!(dir.path().join("meshes").join(cat).is_dir(), "{r}");
+    }
+    assert!(
+        std::fs::read_dir(dir.path().join("annotations"))
+            .unwrap()
+            .count()
+            >= 8
+    );
+}

@@ -10,6 +10,7 @@ use graspmolmo_infer::InferError;
 use graspmolmo_model::{Quantization, WeightFormat};
 
 pub mod bench;
+pub mod datagen;
 pub mod eval;
 pub mod generate;
 pub mod inputs;
