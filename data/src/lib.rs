@@ -20,6 +20,7 @@ pub mod prompt;
 pub mod rng;
 pub mod sample_scene;
 pub mod tokenizer;
+pub mod vec3;
 
 pub use cloud::{DepthImage, DepthOptions, PointCloud, RgbdFrame};
 pub use error::DataError;

@@ -4,6 +4,7 @@
 //! every run, so the committed files can be checked against this generator.
 
 use crate::geometry::{Camera, CameraFromGrasp, Intrinsics, Transform, World, WorldFromCamera};
+use crate::vec3::{add, cross, dot, scale, sub, unit, V3};
 use crate::{DepthImage, RgbImage};
 
 pub const WIDTH: usize = 640;
@@ -30,31 +31,6 @@ impl SampleScene {
             data: self.depth_mm.iter().map(|&d| d as f32 * 0.001).collect(),
         }
     }
-}
-
-type V3 = [f64; 3];
-
-fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn add(a: V3, b: V3) -> V3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-fn scale(a: V3, s: f64) -> V3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-fn dot(a: V3, b: V3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn norm(a: V3) -> V3 {
-    scale(a, 1.0 / dot(a, a).sqrt())
 }
 
 /// Scene primitives in the world frame (z up, table top at z = 0).
@@ -178,7 +154,7 @@ fn intersect(shape: &Shape, o: V3, d: V3) -> Option<(f64, V3)> {
                 let t = (-b - disc.sqrt()) / (2.0 * a);
                 let z = o[2] + t * d[2];
                 if t > 0.0 && z >= z0 && z <= z1 {
-                    best = Some((t, norm([ox + t * d[0], oy + t * d[1], 0.0])));
+                    best = Some((t, unit([ox + t * d[0], oy + t * d[1], 0.0])));
                 }
             }
             if d[2].abs() > 1e-12 {
@@ -202,8 +178,8 @@ pub fn camera() -> (Intrinsics, WorldFromCamera) {
     };
     let eye = [0.0, -0.55, 0.45];
     let target = [0.0, 0.02, 0.06];
-    let z = norm(sub(target, eye));
-    let x = norm(cross(z, [0.0, 0.0, 1.0]));
+    let z = unit(sub(target, eye));
+    let x = unit(cross(z, [0.0, 0.0, 1.0]));
     let y = cross(z, x);
     let pose = Transform::<World, Camera>::from_parts(
         [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]],
@@ -226,8 +202,8 @@ impl Rng {
 /// A world-frame grasp from its approach (z) and closing (x) axes and the point the finger
 /// volume centre (0.089 along z) should sit at.
 fn grasp_at(centre: V3, approach: V3, closing: V3) -> Transform<World, crate::geometry::Grasp> {
-    let z = norm(approach);
-    let x = norm(sub(closing, scale(z, dot(closing, z))));
+    let z = unit(approach);
+    let x = unit(sub(closing, scale(z, dot(closing, z))));
     let y = cross(z, x);
     let t = sub(centre, scale(z, 0.089));
     Transform::from_parts(
@@ -337,7 +313,7 @@ pub fn generate() -> SampleScene {
     let objs = objects();
     let r = pose.rotation();
     let eye = pose.translation();
-    let light = norm([0.3, -0.5, 1.0]);
+    let light = unit([0.3, -0.5, 1.0]);
     let mut rgb = vec![0u8; WIDTH * HEIGHT * 3];
     let mut depth = vec![0u16; WIDTH * HEIGHT];
     let cam_z = pose.axis(2);
@@ -348,7 +324,7 @@ pub fn generate() -> SampleScene {
                 (v as f64 - k.k[1][2]) / k.k[1][1],
                 1.0,
             ];
-            let d = norm([0, 1, 2].map(|i| r[i][0] * dc[0] + r[i][1] * dc[1] + r[i][2] * dc[2]));
+            let d = unit([0, 1, 2].map(|i| r[i][0] * dc[0] + r[i][1] * dc[1] + r[i][2] * dc[2]));
             let mut hit: Option<(f64, V3, [f64; 3])> = None;
             for o in &objs {
                 if let Some((t, n)) = intersect(&o.shape, eye, d) {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use super::antipodal::{sample_grasps, AntipodalConfig, AntipodalGrasp, ObjectFromGrasp};
 use super::assets::ProceduralAsset;
-use super::mesh::{add, norm, scale, sub, MeshCollider, V3};
+use super::mesh::{add, length, scale, sub, MeshCollider, V3};
 use crate::hand::PALM_DEPTH;
 use crate::{DataError, Result};
 
@@ -221,7 +221,7 @@ pub fn write_library(
 
 /// Whether `p` (object frame) is within `tol` of the surface.
 pub fn on_surface(collider: &MeshCollider, p: V3, tol: f64) -> bool {
-    norm(sub(collider.closest(p), p)) <= tol
+    length(sub(collider.closest(p), p)) <= tol
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 //! must not touch the object's surface (parry3d's exact test) nor sit inside it. Grasps are in
 //! the object (mesh-file) frame.
 
-use super::mesh::{add, cross, dot, norm, scale, sub, unit, MeshCollider, PartMesh, V3};
+use super::mesh::{add, cross, dot, length, scale, sub, unit, MeshCollider, PartMesh, V3};
 use crate::geometry::{Grasp, Transform};
 use crate::hand::{HandCollisionModel, FINGER_TIP_DEPTH, PALM_DEPTH};
 use crate::rng::SplitMix64;
@@ -167,7 +167,7 @@ fn opposite_contact(
     // The exit surface's outward normal points along the ray; parry reports the face normal
     // turned towards the ray's origin, so compare either orientation.
     let exit_normal = hit.normal;
-    let along = dot(exit_normal, inward).abs() / norm(exit_normal).max(1e-12);
+    let along = dot(exit_normal, inward).abs() / length(exit_normal).max(1e-12);
     (along >= cone).then_some((hit.point, width))
 }
 

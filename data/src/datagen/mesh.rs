@@ -10,38 +10,8 @@ use parry3d::shape::{FeatureId, TriMesh};
 use crate::rng::SplitMix64;
 use crate::{DataError, Result};
 
-pub type V3 = [f64; 3];
-
-pub(crate) fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-pub(crate) fn add(a: V3, b: V3) -> V3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-pub(crate) fn scale(a: V3, s: f64) -> V3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-pub(crate) fn dot(a: V3, b: V3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-pub(crate) fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-pub(crate) fn norm(a: V3) -> f64 {
-    dot(a, a).sqrt()
-}
-pub(crate) fn unit(a: V3) -> V3 {
-    let n = norm(a);
-    if n > 0.0 {
-        scale(a, 1.0 / n)
-    } else {
-        a
-    }
-}
+pub use crate::vec3::V3;
+pub(crate) use crate::vec3::{add, cross, dot, length, scale, sub, unit};
 
 /// A rotation as rows (`p' = R p`).
 pub type Rotation = [[f64; 3]; 3];
@@ -131,7 +101,7 @@ impl PartMesh {
     pub fn triangle_area_normal(&self, i: usize) -> (f64, V3) {
         let [a, b, c] = self.corners(i);
         let n = cross(sub(b, a), sub(c, a));
-        (0.5 * norm(n), unit(n))
+        (0.5 * length(n), unit(n))
     }
 
     pub fn area(&self) -> f64 {
@@ -445,7 +415,7 @@ impl MeshCollider {
 
     /// Distance from `p` to the surface.
     pub fn distance(&self, p: V3) -> f64 {
-        norm(sub(self.closest(p), p))
+        length(sub(self.closest(p), p))
     }
 }
 
@@ -485,7 +455,7 @@ mod tests {
         )));
         // The centroid of a closed symmetric surface is its centre.
         let c = PartMesh::cuboid("b", [0.1, -0.2, 0.3], [0.01, 0.02, 0.03]).centroid();
-        assert!(norm(sub(c, [0.1, -0.2, 0.3])) < 1e-12);
+        assert!(length(sub(c, [0.1, -0.2, 0.3])) < 1e-12);
     }
 
     #[test]
@@ -500,7 +470,7 @@ mod tests {
         assert!(col.contains([0.01, 0.005, -0.01]));
         assert!(!col.contains([0.03, 0.0, 0.0]));
         let p = col.closest([0.0, 0.0, 0.05]);
-        assert!(norm(sub(p, [0.0, 0.0, 0.02])) < 1e-6);
+        assert!(length(sub(p, [0.0, 0.0, 0.02])) < 1e-6);
         let mut rng = SplitMix64(3);
         for s in cube.sample_surface(100, &mut rng) {
             assert!(col.distance(s.point) < 1e-6);
