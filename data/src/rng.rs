@@ -19,6 +19,16 @@ impl SplitMix64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 
+    /// Uniform in [lo, hi).
+    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next_f64()
+    }
+
+    /// A seed for item `index` of a run seeded `seed`: independent streams per item.
+    pub fn derive(seed: u64, index: u64) -> u64 {
+        SplitMix64(seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64()
+    }
+
     pub fn below(&mut self, n: usize) -> usize {
         (self.next_f64() * n as f64) as usize % n.max(1)
     }

@@ -71,9 +71,11 @@ enum Command {
     /// --model like the original.
     #[command(after_help = EXIT_CODES)]
     Quantize(cli::quantize::QuantizeCmd),
-    /// PRISM data generation (so far: `datagen assets`, the procedural asset library).
-    #[command(subcommand)]
-    Datagen(cli::datagen::DatagenCommand),
+    /// PRISM data generation: `datagen --assets builtin --out DIR --scenes N` composes, renders
+    /// and matches scenes into the released PRISM layout; `datagen assets` writes the procedural
+    /// asset library.
+    #[command(after_help = EXIT_CODES)]
+    Datagen(cli::datagen::DatagenArgs),
     /// Benchmarks, printed as tables.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),

@@ -159,3 +159,86 @@ fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
     assert_eq!(s["skipped_examples"], 0);
     assert!(s["last_checkpoint"].as_str().is_some());
 }
+
+/// Issue 21, acceptance 5: `inspect` reads a generated PRISM set unchanged; every sample it shows
+/// is one of the generated rows, with the target our PRISM reader builds from that row's obs.
+#[test]
+fn inspect_reads_a_generated_prism_set() {
+    use graspmolmo_data::datagen::{assets, pipeline, scene::SceneConfig};
+    use graspmolmo_data::datasets::prism::{training_target, Prism, Split};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("generated");
+    let cfg = pipeline::DatagenConfig {
+        scenes: 3,
+        seed: 4,
+        scene: SceneConfig {
+            width: 160,
+            height: 120,
+            views: 3,
+            ..SceneConfig::default()
+        },
+        ..pipeline::DatagenConfig::default()
+    };
+    pipeline::generate(
+        &data,
+        &assets::builtin_assets(),
+        &cfg,
+        &pipeline::Matching::RuleBased,
+        &|| {},
+    )
+    .unwrap();
+    let prism = Prism::open(&data).unwrap();
+    let mut want = std::collections::HashSet::new();
+    for r in prism.rows(Split::Train).unwrap() {
+        let view = prism
+            .scene(&r.scene_path)
+            .unwrap()
+            .view(&r.view_id)
+            .unwrap();
+        let obs = &view.obs[view.obs_index(&r.obs_id).unwrap()];
+        want.insert((r.prompt(), training_target(&r, obs, 160, 120, true)));
+    }
+    assert!(!want.is_empty());
+    let text = format!(
+        r#"
+[model]
+base = "{base}"
+
+[data]
+seed = 2
+sources = [{{ name = "prism", kind = "prism", weight = 1.0, path = "{prism}", split = "train" }}]
+
+[run]
+out = "{out}"
+max_steps = 1
+"#,
+        base = fixture("molmo-tiny").display(),
+        prism = data.display(),
+        out = dir.path().join("out").display(),
+    );
+    let config = dir.path().join("run.toml");
+    std::fs::write(&config, text).unwrap();
+    let o = bin()
+        .args(["inspect", "--count", "8", "--json", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 8);
+    for r in &rows {
+        assert!(r["error"].is_null(), "{r}");
+        assert_eq!(
+            (r["width"].as_u64(), r["height"].as_u64()),
+            (Some(160), Some(120))
+        );
+        let key = (
+            r["prompt"].as_str().unwrap().to_string(),
+            r["target"].as_str().unwrap().to_string(),
+        );
+        assert!(want.contains(&key), "not a generated sample: {r}");
+    }
+}

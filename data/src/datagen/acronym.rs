@@ -16,7 +16,7 @@ use crate::{DataError, Result};
 /// The grasp point ray: from the palm point along the approach, hits closer than this count.
 pub const GRASP_POINT_REACH: f64 = 0.112 - PALM_DEPTH;
 /// Grasps per object chosen for annotation (`--n-grasps` of §5.1).
-pub const SAMPLED_PER_OBJECT: usize = 4;
+pub const SAMPLED_PER_OBJECT: usize = 8;
 
 /// A grasp's point (§5.1 step 2), in the frame of `collider`'s mesh: the first surface hit of
 /// the ray from `t + 0.066 z` along `+z` when closer than [`GRASP_POINT_REACH`], else the
@@ -67,7 +67,7 @@ pub fn sample_for_annotation(grasps: &[AntipodalGrasp], n: usize) -> Vec<usize> 
     out
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| DataError::Dataset {
             path: dir.to_path_buf(),
@@ -140,13 +140,17 @@ pub fn acronym_h5(asset: &ProceduralAsset, obj: &LibraryObject, stroke: f64) -> 
     })
 }
 
+/// The annotations' object description of `asset`.
+pub fn object_description(asset: &ProceduralAsset) -> String {
+    format!("The grasp is on the {}.", asset.category.to_lowercase())
+}
+
 /// The synthetic annotation of grasp `grasp_id` of `asset` (§3.3).
 pub fn annotation_json(asset: &ProceduralAsset, grasp: &AntipodalGrasp, grasp_id: usize) -> String {
-    let words = asset.category.to_lowercase();
     serde_json::json!({
         "obj": {"object_category": asset.category, "object_id": asset.object_id()},
         "grasp_id": grasp_id,
-        "obj_description": format!("The grasp is on the {words}."),
+        "obj_description": object_description(asset),
         "grasp_description": asset.grasp_descriptions[grasp.part],
         "grasp_label": "good",
         "is_mesh_malformed": false,
@@ -155,6 +159,70 @@ pub fn annotation_json(asset: &ProceduralAsset, grasp: &AntipodalGrasp, grasp_id
         "study_id": "graspmolmo-rs-procedural",
     })
     .to_string()
+}
+
+/// The grasps to annotate: [`sample_for_annotation`] over the grasps whose gripper marker stays
+/// clear of the plane the object rests on in its upright pose (scenes place objects upright, so
+/// the others can never pass their collision test), topped up from the rest when too few.
+fn annotation_choice(asset: &ProceduralAsset, grasps: &[AntipodalGrasp]) -> Vec<usize> {
+    use super::scene::{MARKER_RADIUS, MARKER_SEGMENTS};
+    let floor = asset.mesh.bounds().0[2];
+    let (clear, rest): (Vec<usize>, Vec<usize>) = (0..grasps.len()).partition(|&i| {
+        MARKER_SEGMENTS
+            .iter()
+            .flat_map(|(a, b)| [a, b])
+            .all(|p| grasps[i].pose.apply(*p)[2] > floor + MARKER_RADIUS)
+    });
+    let pick = |idx: &[usize], n: usize| -> Vec<usize> {
+        let subset: Vec<AntipodalGrasp> = idx.iter().map(|&i| grasps[i]).collect();
+        sample_for_annotation(&subset, n)
+            .into_iter()
+            .map(|k| idx[k])
+            .collect()
+    };
+    let mut out = pick(&clear, SAMPLED_PER_OBJECT);
+    if out.len() < SAMPLED_PER_OBJECT {
+        out.extend(pick(&rest, SAMPLED_PER_OBJECT - out.len()));
+        out.sort_unstable();
+    }
+    out
+}
+
+/// The library entry of `asset` (item `index` of a library seeded `seed`), in memory; its
+/// grasp file would be written under `root`.
+pub fn library_object(
+    root: &Path,
+    asset: &ProceduralAsset,
+    cfg: &AntipodalConfig,
+    seed: u64,
+    index: usize,
+) -> Result<LibraryObject> {
+    let object_seed = crate::rng::SplitMix64::derive(seed, index as u64);
+    let grasps = sample_grasps(&asset.mesh, cfg, object_seed)?;
+    if grasps.is_empty() {
+        return Err(DataError::Datagen(format!(
+            "{}: no grasp passed the antipodal and hand checks",
+            asset.stem()
+        )));
+    }
+    let collider = asset.mesh.collider()?;
+    let centroid = asset.mesh.centroid();
+    let points = grasps
+        .iter()
+        .map(|g| {
+            let (p, hit) = grasp_point(&collider, &g.pose);
+            (sub(p, centroid), hit)
+        })
+        .collect();
+    let sampled = annotation_choice(asset, &grasps);
+    Ok(LibraryObject {
+        category: asset.category.to_string(),
+        object_id: asset.object_id(),
+        grasps,
+        points,
+        sampled,
+        h5: root.join("grasps").join(format!("{}.h5", asset.stem())),
+    })
 }
 
 /// Writes the library of `assets` under `root`, sampling each object's grasps with seed
@@ -167,34 +235,7 @@ pub fn write_library(
 ) -> Result<Vec<LibraryObject>> {
     let mut out = Vec::with_capacity(assets.len());
     for (i, asset) in assets.iter().enumerate() {
-        let object_seed =
-            crate::rng::SplitMix64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
-                .next_u64();
-        let grasps = sample_grasps(&asset.mesh, cfg, object_seed)?;
-        if grasps.is_empty() {
-            return Err(DataError::Datagen(format!(
-                "{}: no grasp passed the antipodal and hand checks",
-                asset.stem()
-            )));
-        }
-        let collider = asset.mesh.collider()?;
-        let centroid = asset.mesh.centroid();
-        let points = grasps
-            .iter()
-            .map(|g| {
-                let (p, hit) = grasp_point(&collider, &g.pose);
-                (sub(p, centroid), hit)
-            })
-            .collect();
-        let sampled = sample_for_annotation(&grasps, SAMPLED_PER_OBJECT);
-        let obj = LibraryObject {
-            category: asset.category.to_string(),
-            object_id: asset.object_id(),
-            grasps,
-            points,
-            sampled,
-            h5: root.join("grasps").join(format!("{}.h5", asset.stem())),
-        };
+        let obj = library_object(root, asset, cfg, seed, i)?;
         write(
             &root
                 .join("meshes")

@@ -74,7 +74,7 @@ const HAND_PROBES: [V3; 5] = [
 ];
 
 /// Depth of the contact midpoint along the approach, kept clear of the palm and the tips.
-const DEPTH_RANGE: (f64, f64) = (PALM_DEPTH + 0.008, FINGER_TIP_DEPTH - 0.008);
+const DEPTH_RANGE: (f64, f64) = (PALM_DEPTH + 0.008, FINGER_TIP_DEPTH - 0.002);
 
 /// The grasp frame whose closing axis is `x`, approach `z`, with the contact midpoint `mid` at
 /// `depth` along the approach.

@@ -143,8 +143,8 @@ pub fn builtin_assets() -> Vec<ProceduralAsset> {
             "Spatula",
             vec![
                 (
-                    PartMesh::cylinder("handle", 0.008, -0.15, 0.0, 16)
-                        .transformed(&along_x, [0.0, 0.0, 0.008]),
+                    PartMesh::cylinder("handle", 0.01, -0.15, 0.0, 16)
+                        .transformed(&along_x, [0.0, 0.0, 0.01]),
                     "The grasp is on the handle of the spatula, with the fingers around the handle.",
                     vec!["flip the pancake", "stir the vegetables"],
                 ),
@@ -199,14 +199,14 @@ pub fn builtin_assets() -> Vec<ProceduralAsset> {
                     vec!["hand me the scissors safely"],
                 ),
                 (
-                    PartMesh::torus_arc("handle", 0.016, 0.004, 0.0, std::f64::consts::TAU, 24)
-                        .transformed(&flat, [-0.025, 0.016, 0.004]),
+                    PartMesh::torus_arc("handle", 0.016, 0.006, 0.0, std::f64::consts::TAU, 24)
+                        .transformed(&flat, [-0.025, 0.018, 0.006]),
                     "The grasp is on a handle ring of the scissors, pinching the ring.",
                     vec!["cut the paper", "cut the ribbon"],
                 ),
                 (
-                    PartMesh::torus_arc("handle", 0.016, 0.004, 0.0, std::f64::consts::TAU, 24)
-                        .transformed(&flat, [-0.025, -0.016, 0.004]),
+                    PartMesh::torus_arc("handle", 0.016, 0.006, 0.0, std::f64::consts::TAU, 24)
+                        .transformed(&flat, [-0.025, -0.018, 0.006]),
                     "",
                     vec![],
                 ),

@@ -7,4 +7,9 @@
 pub mod acronym;
 pub mod antipodal;
 pub mod assets;
+pub mod llm;
 pub mod mesh;
+pub mod obs;
+pub mod pipeline;
+pub mod render;
+pub mod scene;

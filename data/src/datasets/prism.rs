@@ -392,43 +392,15 @@ impl PrismScene {
                 })?;
         let vp = self.f64s(&p("view_pose"), &[Some(4), Some(4)])?;
         let world_from_camera = mat4(&vp);
-        let object_names = match self.file.dataset(&p("object_names")) {
-            Ok(d) => d
-                .read_string()
-                .map_err(|e| self.corrupt(format!("{}: {e}", p("object_names"))))?,
-            Err(_) => vec![],
-        };
-        let mut obs_names = group.groups().map_err(|e| self.corrupt(e))?;
-        obs_names.retain(|n| numbered(n, "obs_").is_some());
-        obs_names.sort_by_key(|n| numbered(n, "obs_"));
-        for (i, n) in obs_names.iter().enumerate() {
-            if numbered(n, "obs_") != Some(i) {
-                return Err(SampleError::BadView {
-                    path: self.label.clone(),
-                    reason: format!(
-                        "{view_id}: obs groups are {obs_names:?}, not obs_0 .. obs_{}",
-                        obs_names.len().saturating_sub(1)
-                    ),
-                });
-            }
-        }
+        let object_names = self.object_names(view_id)?;
+        let obs_names = self.obs_names(view_id, &group)?;
         let mut obs = Vec::with_capacity(obs_names.len());
         for name in obs_names {
             let q = |d: &str| format!("{view_id}/{name}/{d}");
             let pose = self.f64s(&q("grasp_pose"), &[Some(4), Some(4)])?;
             let gp = self.f64s(&q("grasp_point"), &[Some(3)])?;
             let px = self.f64s(&q("grasp_point_px"), &[Some(2)])?;
-            let annot = self
-                .dataset(&q("annot"))?
-                .read_string()
-                .map_err(|e| self.corrupt(format!("{}: {e}", q("annot"))))?;
-            let annotation =
-                parse_annotation(annot.first().map_or("", String::as_str)).map_err(|reason| {
-                    SampleError::BadView {
-                        path: self.label.clone(),
-                        reason: format!("{}: {reason}", q("annot")),
-                    }
-                })?;
+            let annotation = self.annotation(&q("annot"))?;
             obs.push(PrismObs {
                 obs_id: name,
                 grasp: CameraFromGrasp::from_matrix_unchecked(mat4(&pose)),
@@ -447,6 +419,85 @@ impl PrismScene {
             obs,
         })
     }
+}
+
+impl PrismScene {
+    /// A view's `object_names` (empty when the dataset is absent).
+    fn object_names(&self, view_id: &str) -> std::result::Result<Vec<String>, SampleError> {
+        let path = format!("{view_id}/object_names");
+        match self.file.dataset(&path) {
+            Ok(d) => d
+                .read_string()
+                .map_err(|e| self.corrupt(format!("{path}: {e}"))),
+            Err(_) => Ok(vec![]),
+        }
+    }
+
+    /// A view's obs groups, checked to be `obs_0 .. obs_{n-1}`.
+    fn obs_names(
+        &self,
+        view_id: &str,
+        group: &hdf5_pure::Group,
+    ) -> std::result::Result<Vec<String>, SampleError> {
+        let mut obs_names = group.groups().map_err(|e| self.corrupt(e))?;
+        obs_names.retain(|n| numbered(n, "obs_").is_some());
+        obs_names.sort_by_key(|n| numbered(n, "obs_"));
+        for (i, n) in obs_names.iter().enumerate() {
+            if numbered(n, "obs_") != Some(i) {
+                return Err(SampleError::BadView {
+                    path: self.label.clone(),
+                    reason: format!(
+                        "{view_id}: obs groups are {obs_names:?}, not obs_0 .. obs_{}",
+                        obs_names.len().saturating_sub(1)
+                    ),
+                });
+            }
+        }
+        Ok(obs_names)
+    }
+
+    /// The parsed `annot` at `path`.
+    fn annotation(&self, path: &str) -> std::result::Result<Annotation, SampleError> {
+        let annot = self
+            .dataset(path)?
+            .read_string()
+            .map_err(|e| self.corrupt(format!("{path}: {e}")))?;
+        parse_annotation(annot.first().map_or("", String::as_str)).map_err(|reason| {
+            SampleError::BadView {
+                path: self.label.clone(),
+                reason: format!("{path}: {reason}"),
+            }
+        })
+    }
+
+    /// A view's labels without its images: `object_names` and each obs's id and annotation
+    /// (what task matching reads).
+    pub fn view_labels(&self, view_id: &str) -> std::result::Result<ViewLabels, SampleError> {
+        guarded(&self.label, || {
+            let group = self
+                .file
+                .group(view_id)
+                .map_err(|e| self.corrupt(format!("{view_id}: {e}")))?;
+            let object_names = self.object_names(view_id)?;
+            let obs = self
+                .obs_names(view_id, &group)?
+                .into_iter()
+                .map(|name| {
+                    let a = self.annotation(&format!("{view_id}/{name}/annot"))?;
+                    Ok((name, a))
+                })
+                .collect::<std::result::Result<Vec<_>, SampleError>>()?;
+            Ok(ViewLabels { object_names, obs })
+        })
+    }
+}
+
+/// The labels of a view ([`PrismScene::view_labels`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewLabels {
+    pub object_names: Vec<String>,
+    /// `(obs_id, annotation)` in obs order.
+    pub obs: Vec<(String, Annotation)>,
 }
 
 fn mat4(v: &[f64]) -> [[f64; 4]; 4] {

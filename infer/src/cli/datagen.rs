@@ -1,11 +1,184 @@
-//! `graspmolmo datagen`: PRISM data generation. So far its first stage, `datagen assets`: the
-//! built-in procedural assets as a processed asset library (meshes, ACRONYM grasp files with
-//! grasp points, annotations), the input that scene generation reads.
+//! `graspmolmo datagen`: PRISM data generation. `datagen --assets builtin --out DIR --scenes N`
+//! composes, renders and matches scenes into the released PRISM layout; `datagen assets` writes
+//! the built-in procedural assets as a processed asset library (meshes, ACRONYM grasp files with
+//! grasp points, annotations).
 
 use std::path::PathBuf;
 
+use graspmolmo_data::datagen::llm::LlmConfig;
+use graspmolmo_data::datagen::pipeline::{generate, DatagenConfig, Matching};
+use graspmolmo_data::datagen::scene::{Mode, SceneConfig};
 use graspmolmo_data::datagen::{acronym, antipodal::AntipodalConfig, assets};
 use graspmolmo_infer::InferError;
+
+/// `graspmolmo datagen`: a generation run, or one of its subcommands.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct DatagenArgs {
+    #[command(subcommand)]
+    command: Option<DatagenCommand>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+impl DatagenArgs {
+    pub fn run(self) -> anyhow::Result<u8> {
+        match self.command {
+            Some(c) => c.run(),
+            None => self.run.run(),
+        }
+    }
+}
+
+/// A generation run.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// The asset library: `builtin` (the procedural set). Reading an ACRONYM + ShapeNet-Sem
+    /// library folder is not built yet.
+    #[arg(long)]
+    assets: Option<String>,
+    /// Output folder: obs/<scene_id>.hdf5, train.csv, test.csv, PRISM-train/ and PRISM-test/
+    /// tar shards, tasks.json, annotated_grasp_library.json.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Number of scenes; scenes already in obs/ are kept (a killed run resumes).
+    #[arg(long)]
+    scenes: Option<usize>,
+    /// Views per scene.
+    #[arg(long, default_value_t = 10)]
+    views: usize,
+    /// Global seed: scene i is seeded f(seed, i), the same seed gives the same files.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Scenes rendered in parallel (one renderer each); the output does not depend on it.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// compat: the released PRISM's camera sampling (its REF-BUG); fixed: as intended.
+    #[arg(long, default_value = "compat", value_parser = ["compat", "fixed"])]
+    mode: String,
+    /// Image width and height.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    /// Scene i goes to the test split when i % test-every == 0.
+    #[arg(long, default_value_t = 10)]
+    test_every: usize,
+    /// Scenes per tar shard.
+    #[arg(long, default_value_t = 16)]
+    scenes_per_tar: usize,
+    /// Match tasks to grasps with an OpenAI-compatible endpoint (base URL, e.g.
+    /// https://api.openai.com/v1) instead of the built-in rule-based matcher.
+    #[arg(long)]
+    llm_url: Option<String>,
+    #[arg(long, default_value = "gpt-4o")]
+    llm_model: String,
+    /// Environment variable holding the API key (sent as a bearer token when set).
+    #[arg(long, default_value = "OPENAI_API_KEY")]
+    llm_key_env: String,
+    /// LLM requests in flight at once.
+    #[arg(long, default_value_t = 8)]
+    llm_batch: usize,
+    /// The summary as one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+impl RunArgs {
+    fn run(self) -> anyhow::Result<u8> {
+        let missing = |what: &'static str| InferError::Argument {
+            what,
+            why: "required (or use a subcommand: datagen assets)".into(),
+        };
+        let assets_arg = self.assets.ok_or_else(|| missing("assets"))?;
+        let out = self.out.ok_or_else(|| missing("out"))?;
+        let scenes = self.scenes.ok_or_else(|| missing("scenes"))?;
+        if assets_arg != "builtin" {
+            return Err(InferError::Argument {
+                what: "assets",
+                why: format!(
+                    "{assets_arg}: only the built-in procedural set (`builtin`) can be read so far"
+                ),
+            }
+            .into());
+        }
+        if self.views == 0 || self.width == 0 || self.height == 0 {
+            return Err(InferError::Argument {
+                what: "views",
+                why: "views, width and height must be positive".into(),
+            }
+            .into());
+        }
+        std::fs::create_dir_all(&out).map_err(|e| InferError::Argument {
+            what: "out",
+            why: format!("cannot create {}: {e}", out.display()),
+        })?;
+        let cfg = DatagenConfig {
+            scenes,
+            seed: self.seed,
+            jobs: self.jobs.max(1),
+            scene: SceneConfig {
+                views: self.views,
+                width: self.width,
+                height: self.height,
+                mode: Mode::parse(&self.mode).unwrap_or(Mode::Compat),
+                ..SceneConfig::default()
+            },
+            test_every: self.test_every.max(1),
+            scenes_per_tar: self.scenes_per_tar.max(1),
+        };
+        let matching = match self.llm_url {
+            Some(url) => Matching::Llm(LlmConfig {
+                url,
+                model: self.llm_model,
+                api_key: std::env::var(&self.llm_key_env)
+                    .ok()
+                    .filter(|k| !k.is_empty()),
+                batch: self.llm_batch.max(1),
+                cache: out.join("llm_matches.jsonl"),
+                timeout_s: 120,
+            }),
+            None => Matching::RuleBased,
+        };
+        tracing::info!(seed = cfg.seed, scenes, jobs = cfg.jobs, mode = %self.mode, "datagen");
+        let bar = indicatif::ProgressBar::new(scenes as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} scenes {pos}/{len} [{elapsed_precise} < {eta_precise}] {per_sec}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        let report = generate(&out, &assets::builtin_assets(), &cfg, &matching, &|| {
+            bar.inc(1)
+        })
+        .map_err(InferError::from)?;
+        bar.finish_and_clear();
+        if self.json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else {
+            println!(
+                "{} scenes ({} rendered, {} already there), {} views, {} obs; {} train + {} test \
+                 samples; {} match sets{}; renderer {}; {:.1} s",
+                report.scenes_rendered + report.scenes_skipped,
+                report.scenes_rendered,
+                report.scenes_skipped,
+                report.views,
+                report.obs,
+                report.train_samples,
+                report.test_samples,
+                report.match_sets,
+                if report.llm_requests > 0 {
+                    format!(" ({} LLM requests)", report.llm_requests)
+                } else {
+                    String::new()
+                },
+                report.renderer,
+                report.seconds
+            );
+        }
+        Ok(0)
+    }
+}
 
 #[derive(clap::Subcommand)]
 pub enum DatagenCommand {

@@ -1,0 +1,104 @@
+//! `graspmolmo datagen` (issue 21) through the binary: 20 scenes from the built-in assets, then
+//! our matcher pointed exactly at each sample's `grasp_point_px` picks that sample's obs among
+//! the view's candidates (at least 90%, the figure and failures printed), and
+//! `graspmolmo eval prism --baseline random` runs on the output unchanged.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::Command;
+
+use graspmolmo_data::datasets::prism::{Prism, Split, FAR_CLIP};
+use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
+}
+
+fn run_ok(c: &mut Command) -> std::process::Output {
+    let o = c.output().unwrap();
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn datagen(out: &Path) -> serde_json::Value {
+    let o = run_ok(
+        bin()
+            .args([
+                "datagen", "--assets", "builtin", "--scenes", "20", "--seed", "3", "--jobs", "2",
+                "--width", "320", "--height", "240", "--json", "--out",
+            ])
+            .arg(out),
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+#[test]
+fn pointing_at_a_sample_selects_it_and_eval_prism_runs_on_the_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("prism");
+    let report = datagen(&data);
+    assert_eq!(report["scenes_rendered"], 20);
+    assert_eq!(report["views"], 200);
+    let prism = Prism::open(&data).unwrap();
+    let mut samples = BTreeSet::new();
+    for split in [Split::Train, Split::Test] {
+        for r in prism.rows(split).unwrap() {
+            samples.insert((r.scene_path, r.view_id, r.obs_id));
+        }
+    }
+    let (mut hit, mut failures) = (0, Vec::new());
+    for (scene_path, view_id, obs_id) in &samples {
+        let view = prism.scene(scene_path).unwrap().view(view_id).unwrap();
+        let want = view.obs_index(obs_id).unwrap();
+        let px = view.obs[want].grasp_point_px;
+        let m = match_grasp(
+            &view.cloud(FAR_CLIP),
+            &view.intrinsics,
+            &view.candidates(),
+            px,
+            &MatchOptions::default(),
+        )
+        .unwrap();
+        if m.chosen == want {
+            hit += 1;
+        } else {
+            let chosen = &m.ranking.iter().find(|c| c.index == m.chosen).unwrap();
+            let ours = m.ranking.iter().find(|c| c.index == want).unwrap();
+            failures.push(format!(
+                "{scene_path} {view_id} {obs_id}: chose obs_{} ({:?} px away, {:?}); ours {:?} px away ({:?})",
+                m.chosen, chosen.pixel_distance, chosen.source, ours.pixel_distance, ours.source
+            ));
+        }
+    }
+    let share = hit as f64 / samples.len() as f64;
+    eprintln!(
+        "matcher: {hit} of {} samples select their own obs ({:.1}%)",
+        samples.len(),
+        100.0 * share
+    );
+    for f in &failures {
+        eprintln!("  {f}");
+    }
+    assert!(samples.len() >= 50, "{} samples", samples.len());
+    assert!(share >= 0.9, "{share}");
+
+    let out = dir.path().join("eval");
+    run_ok(
+        bin()
+            .args(["eval", "prism", "--baseline", "random", "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(&out),
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let lines = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
+    let test_rows = prism.rows(Split::Test).unwrap().len();
+    assert_eq!(lines.lines().count(), test_rows, "{summary}");
+    eprintln!("eval prism --baseline random: {summary}");
+}
