@@ -16,9 +16,11 @@ use graspmolmo_data::datagen::llm::{llm_matches, LlmConfig};
 use graspmolmo_data::datagen::mesh::MeshCollider;
 use graspmolmo_data::datagen::pipeline::{
     annotated_library, builtin_scene_assets, builtin_tasks, generate, obs_path, read_labels,
-    rule_based_matches, DatagenConfig, Matching,
+    rule_based_matches, DatagenConfig, Matching, Tasks,
 };
-use graspmolmo_data::datagen::scene::{compose, marker_collides, SceneConfig, GRASP_LOCAL_POINTS};
+use graspmolmo_data::datagen::scene::{
+    compose, marker_collides, SceneAsset, SceneConfig, GRASP_LOCAL_POINTS,
+};
 use graspmolmo_data::datasets::prism::{Prism, Split};
 use graspmolmo_data::vec3::{length, sub};
 
@@ -38,15 +40,26 @@ fn set_config() -> DatagenConfig {
     }
 }
 
+/// The built-in assets (grasps sampled with `seed`) and their tasks.
+fn builtin(seed: u64) -> (Vec<SceneAsset>, Tasks) {
+    let procedural = builtin_assets();
+    (
+        builtin_scene_assets(&procedural, seed).unwrap(),
+        builtin_tasks(&procedural),
+    )
+}
+
 /// The 20-scene set, generated once for this file's tests.
 fn generated() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let t = std::time::Instant::now();
+        let (assets, tasks) = builtin(SEED);
         let r = generate(
             dir.path(),
-            &builtin_assets(),
+            &assets,
+            &tasks,
             &set_config(),
             &Matching::RuleBased,
             &|| {},
@@ -134,7 +147,7 @@ fn seen(world: &MeshCollider, eye: [f64; 3], p: [f64; 3]) -> bool {
 fn every_sample_passes_the_geometry_checks_of_its_composed_scene() {
     let root = generated();
     let cfg = set_config();
-    let assets = builtin_scene_assets(&builtin_assets(), SEED).unwrap();
+    let (assets, _) = builtin(SEED);
     let (w, h) = (cfg.scene.width, cfg.scene.height);
     let (mut obs_checked, mut by_ray, mut pixels, mut pixel_mismatch) = (0, 0, 0, 0);
     let mut worst_depth = 0f64;
@@ -316,9 +329,25 @@ fn the_same_seed_gives_the_same_bytes_with_one_job_or_two_and_a_rerun_resumes() 
         scenes_per_tar: 2,
     };
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let assets = builtin_assets();
-    generate(a.path(), &assets, &cfg(1), &Matching::RuleBased, &|| {}).unwrap();
-    generate(b.path(), &assets, &cfg(2), &Matching::RuleBased, &|| {}).unwrap();
+    let (assets, tasks) = builtin(11);
+    generate(
+        a.path(),
+        &assets,
+        &tasks,
+        &cfg(1),
+        &Matching::RuleBased,
+        &|| {},
+    )
+    .unwrap();
+    generate(
+        b.path(),
+        &assets,
+        &tasks,
+        &cfg(2),
+        &Matching::RuleBased,
+        &|| {},
+    )
+    .unwrap();
     let (fa, fb) = (files_under(a.path()), files_under(b.path()));
     assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
     for (k, v) in &fa {
@@ -335,9 +364,16 @@ fn the_same_seed_gives_the_same_bytes_with_one_job_or_two_and_a_rerun_resumes() 
     // A killed run: one scene's file gone; the rerun renders it alone, the rest are kept.
     std::fs::remove_file(obs_path(a.path(), 11, 1)).unwrap();
     let calls = AtomicUsize::new(0);
-    let r = generate(a.path(), &assets, &cfg(1), &Matching::RuleBased, &|| {
-        calls.fetch_add(1, Ordering::SeqCst);
-    })
+    let r = generate(
+        a.path(),
+        &assets,
+        &tasks,
+        &cfg(1),
+        &Matching::RuleBased,
+        &|| {
+            calls.fetch_add(1, Ordering::SeqCst);
+        },
+    )
     .unwrap();
     assert_eq!(
         (r.scenes_rendered, r.scenes_skipped, calls.into_inner()),
@@ -428,7 +464,7 @@ fn the_llm_matcher_asks_once_per_object_and_candidate_caches_and_validates() {
         .map(|i| read_labels(&obs_path(root, SEED, i)).unwrap())
         .collect();
     let library = annotated_library(&scenes);
-    let tasks = builtin_tasks(&builtin_assets());
+    let (_, tasks) = builtin(SEED);
     let (url, count) = stub_server();
     let dir = tempfile::tempdir().unwrap();
     let cfg = LlmConfig {

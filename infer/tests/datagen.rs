@@ -102,3 +102,69 @@ fn pointing_at_a_sample_selects_it_and_eval_prism_runs_on_the_output() {
     assert_eq!(lines.lines().count(), test_rows, "{summary}");
     eprintln!("eval prism --baseline random: {summary}");
 }
+
+/// `--assets DIR` reads a processed library in the original's layout: the one `datagen assets`
+/// writes generates scenes whose obs carry that library's annotations and tasks.
+#[test]
+fn a_library_folder_generates_scenes_with_its_annotations() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = dir.path().join("library");
+    run_ok(
+        bin()
+            .args(["datagen", "assets", "--seed", "2", "--json", "--out"])
+            .arg(&lib),
+    );
+    let data = dir.path().join("prism");
+    let o = run_ok(
+        bin()
+            .args(["datagen", "--assets"])
+            .arg(&lib)
+            .args([
+                "--scenes",
+                "2",
+                "--views",
+                "3",
+                "--width",
+                "160",
+                "--height",
+                "120",
+                "--seed",
+                "2",
+                "--test-every",
+                "2",
+                "--json",
+                "--out",
+            ])
+            .arg(&data),
+    );
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["views"], 6, "{report}");
+    let prism = Prism::open(&data).unwrap();
+    let annotations: BTreeSet<String> = std::fs::read_dir(lib.join("annotations"))
+        .unwrap()
+        .map(|e| {
+            let v: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(e.unwrap().path()).unwrap()).unwrap();
+            v["grasp_description"].as_str().unwrap().to_string()
+        })
+        .collect();
+    let rows = prism.rows(Split::Train).unwrap();
+    assert!(!rows.is_empty());
+    for r in rows {
+        assert!(annotations.contains(&r.matching_grasp_desc), "{r:?}");
+    }
+    // A folder without a library is named in the error.
+    let o = bin()
+        .args(["datagen", "--assets"])
+        .arg(dir.path().join("nothing"))
+        .args(["--scenes", "1", "--out"])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("nothing"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

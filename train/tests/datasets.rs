@@ -179,9 +179,11 @@ fn inspect_reads_a_generated_prism_set() {
         },
         ..pipeline::DatagenConfig::default()
     };
+    let procedural = assets::builtin_assets();
     pipeline::generate(
         &data,
-        &assets::builtin_assets(),
+        &pipeline::builtin_scene_assets(&procedural, 4).unwrap(),
+        &pipeline::builtin_tasks(&procedural),
         &cfg,
         &pipeline::Matching::RuleBased,
         &|| {},

@@ -2,8 +2,9 @@
 //! (`meshes/<Category>/<id>.obj`), one ACRONYM grasp file per object (`grasps/<stem>.h5`, §3.1)
 //! with the two keys preprocessing adds (`grasps/points` in the centroid frame, §1.3 and §5.1
 //! step 2; `grasps/sampled_idxs`), and one synthetic annotation per sampled grasp (§3.3,
-//! `annotations/synthetic__<Category>__<objId>__<graspId>__openai.json`). Every file is written
-//! atomically; the same seed gives the same bytes.
+//! `annotations/synthetic__<Category>__<objId>__<graspId>__openai.json`), and the tasks of its
+//! parts (`tasks.json`, §3.4). Every file is written atomically; the same seed gives the same
+//! bytes.
 
 use std::path::{Path, PathBuf};
 
@@ -257,6 +258,11 @@ pub fn write_library(
         }
         out.push(obj);
     }
+    let tasks = super::pipeline::builtin_tasks(assets);
+    write(
+        &root.join("tasks.json"),
+        super::pipeline::tasks_json(&tasks).as_bytes(),
+    )?;
     Ok(out)
 }
 

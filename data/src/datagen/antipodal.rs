@@ -43,8 +43,9 @@ pub struct AntipodalConfig {
 impl Default for AntipodalConfig {
     fn default() -> Self {
         Self {
-            candidates: 4000,
-            max_grasps: 200,
+            // Enough that the flat objects get grasps their upright pose allows.
+            candidates: 20_000,
+            max_grasps: 1000,
             friction: 0.5,
             stroke: 0.08,
             min_width: 0.002,

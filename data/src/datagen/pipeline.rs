@@ -82,8 +82,9 @@ pub fn tasks_json(tasks: &Tasks) -> String {
     serde_json::to_string_pretty(&serde_json::Value::Object(v)).unwrap_or_default()
 }
 
-/// The rule-based matcher of the procedural set: a candidate matches the annotated descriptions
-/// of the same part, which for these assets are the same words.
+/// The rule-based matcher: a candidate matches the annotated description of the same words. For
+/// the procedural set that is the part rule (a part's candidate and its annotations share their
+/// description); other libraries need the LLM matcher.
 pub fn rule_based_matches(tasks: &Tasks, library: &AnnotatedLibrary) -> MatchSets {
     let mut out = MatchSets::new();
     for ((category, object), descriptions) in library {
@@ -161,14 +162,10 @@ pub struct DatagenReport {
     pub seconds: f64,
 }
 
-/// The built-in assets as scene assets, their grasps sampled with `seed` (more than the
-/// library's default, so that the flat objects get grasps their upright pose allows).
+/// The built-in assets as scene assets, their grasps sampled with `seed` as `datagen assets`
+/// writes them ([`AntipodalConfig::default`]).
 pub fn builtin_scene_assets(assets: &[ProceduralAsset], seed: u64) -> Result<Vec<SceneAsset>> {
-    let cfg = AntipodalConfig {
-        candidates: 20_000,
-        max_grasps: 1000,
-        ..AntipodalConfig::default()
-    };
+    let cfg = AntipodalConfig::default();
     assets
         .iter()
         .enumerate()
@@ -465,24 +462,23 @@ pub fn package(
     Ok(counts)
 }
 
-/// The whole run: render, match, package. `tasks.json` and the annotated library are written
-/// beside the output for inspection.
+/// The whole run on `assets` with `tasks`: render, match, package. `tasks.json` and the
+/// annotated library are written beside the output for inspection.
 pub fn generate(
     out: &Path,
-    procedural: &[ProceduralAsset],
+    assets: &[SceneAsset],
+    tasks: &Tasks,
     cfg: &DatagenConfig,
     matching: &Matching,
     progress: &(dyn Fn() + Sync),
 ) -> Result<DatagenReport> {
     let start = std::time::Instant::now();
-    let assets = builtin_scene_assets(procedural, cfg.seed)?;
-    let stats = render_scenes(out, &assets, cfg, progress)?;
+    let stats = render_scenes(out, assets, cfg, progress)?;
     let scenes = (0..cfg.scenes)
         .map(|i| read_labels(&obs_path(out, cfg.seed, i)))
         .collect::<Result<Vec<_>>>()?;
     let library = annotated_library(&scenes);
-    let tasks = builtin_tasks(procedural);
-    write(&out.join("tasks.json"), tasks_json(&tasks).as_bytes())?;
+    write(&out.join("tasks.json"), tasks_json(tasks).as_bytes())?;
     let lib_json: BTreeMap<String, &BTreeSet<String>> = library
         .iter()
         .map(|((c, o), d)| (format!("{c}_{o}"), d))
@@ -494,10 +490,10 @@ pub fn generate(
             .as_bytes(),
     )?;
     let (matches, llm_requests) = match matching {
-        Matching::RuleBased => (rule_based_matches(&tasks, &library), 0),
-        Matching::Llm(llm) => super::llm::llm_matches(llm, &tasks, &library)?,
+        Matching::RuleBased => (rule_based_matches(tasks, &library), 0),
+        Matching::Llm(llm) => super::llm::llm_matches(llm, tasks, &library)?,
     };
-    let (train_samples, test_samples) = package(out, cfg, &scenes, &tasks, &matches)?;
+    let (train_samples, test_samples) = package(out, cfg, &scenes, tasks, &matches)?;
     let views = scenes.iter().map(|s| s.views.len()).sum();
     let obs = scenes
         .iter()

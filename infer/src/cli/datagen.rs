@@ -5,8 +5,11 @@
 
 use std::path::PathBuf;
 
+use graspmolmo_data::datagen::library;
 use graspmolmo_data::datagen::llm::LlmConfig;
-use graspmolmo_data::datagen::pipeline::{generate, DatagenConfig, Matching};
+use graspmolmo_data::datagen::pipeline::{
+    builtin_scene_assets, builtin_tasks, generate, DatagenConfig, Matching,
+};
 use graspmolmo_data::datagen::scene::{Mode, SceneConfig};
 use graspmolmo_data::datagen::{acronym, antipodal::AntipodalConfig, assets};
 use graspmolmo_infer::InferError;
@@ -33,10 +36,14 @@ impl DatagenArgs {
 /// A generation run.
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// The asset library: `builtin` (the procedural set). Reading an ACRONYM + ShapeNet-Sem
-    /// library folder is not built yet.
+    /// The asset library: `builtin` (the procedural set), or a processed library folder in the
+    /// original's layout (grasps/*.h5 with grasps/points, meshes/<Category>/*.obj,
+    /// annotations/*.json), such as `datagen assets` writes.
     #[arg(long)]
     assets: Option<String>,
+    /// tasks.json (§3.4) for a library folder; default <assets>/tasks.json.
+    #[arg(long)]
+    tasks: Option<PathBuf>,
     /// Output folder: obs/<scene_id>.hdf5, train.csv, test.csv, PRISM-train/ and PRISM-test/
     /// tar shards, tasks.json, annotated_grasp_library.json.
     #[arg(long)]
@@ -93,15 +100,6 @@ impl RunArgs {
         let assets_arg = self.assets.ok_or_else(|| missing("assets"))?;
         let out = self.out.ok_or_else(|| missing("out"))?;
         let scenes = self.scenes.ok_or_else(|| missing("scenes"))?;
-        if assets_arg != "builtin" {
-            return Err(InferError::Argument {
-                what: "assets",
-                why: format!(
-                    "{assets_arg}: only the built-in procedural set (`builtin`) can be read so far"
-                ),
-            }
-            .into());
-        }
         if self.views == 0 || self.width == 0 || self.height == 0 {
             return Err(InferError::Argument {
                 what: "views",
@@ -148,10 +146,22 @@ impl RunArgs {
             )
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-        let report = generate(&out, &assets::builtin_assets(), &cfg, &matching, &|| {
-            bar.inc(1)
-        })
-        .map_err(InferError::from)?;
+        let (scene_assets, tasks) = if assets_arg == "builtin" {
+            let procedural = assets::builtin_assets();
+            (
+                builtin_scene_assets(&procedural, cfg.seed).map_err(InferError::from)?,
+                builtin_tasks(&procedural),
+            )
+        } else {
+            let dir = PathBuf::from(&assets_arg);
+            let tasks_path = self.tasks.unwrap_or_else(|| dir.join("tasks.json"));
+            (
+                library::read_library(&dir).map_err(InferError::from)?,
+                library::read_tasks(&tasks_path).map_err(InferError::from)?,
+            )
+        };
+        let report = generate(&out, &scene_assets, &tasks, &cfg, &matching, &|| bar.inc(1))
+            .map_err(InferError::from)?;
         bar.finish_and_clear();
         if self.json {
             println!("{}", serde_json::to_string(&report)?);
@@ -198,10 +208,10 @@ pub struct AssetsCmd {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Grasps kept per object at most.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 1000)]
     grasps: usize,
     /// Candidate contact pairs drawn per object.
-    #[arg(long, default_value_t = 4000)]
+    #[arg(long, default_value_t = 20000)]
     candidates: usize,
     /// One JSON line per object instead of the table.
     #[arg(long)]
