@@ -1,7 +1,8 @@
 //! Everything that is data before it is a tensor: the Molmo tokenizer and prompt templates, the
 //! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
 //! token layout), the point syntax of Molmo/GraspMolmo answers, scene geometry and grasp points,
-//! and the readers of the released datasets (PRISM, TaskGrasp-Image).
+//! the readers of the released datasets (PRISM, TaskGrasp-Image, PixMo), and PRISM data
+//! generation (`datagen`: assets, scenes, rendering, observation files, task matching).
 
 pub mod cloud;
 pub mod datagen;

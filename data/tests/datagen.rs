@@ -18,6 +18,7 @@ use graspmolmo_data::datagen::pipeline::{
     annotated_library, builtin_scene_assets, builtin_tasks, generate, obs_path, read_labels,
     rule_based_matches, DatagenConfig, Matching, Tasks,
 };
+use graspmolmo_data::datagen::render::renderer_for_tests;
 use graspmolmo_data::datagen::scene::{
     compose, marker_collides, SceneAsset, SceneConfig, GRASP_LOCAL_POINTS,
 };
@@ -75,6 +76,9 @@ fn generated() -> &'static Path {
 
 #[test]
 fn the_set_reads_back_through_the_prism_reader_and_h5py() {
+    if !renderer_for_tests() {
+        return;
+    }
     let root = generated();
     let prism = Prism::open(root).unwrap();
     let mut samples = 0;
@@ -145,6 +149,9 @@ fn seen(world: &MeshCollider, eye: [f64; 3], p: [f64; 3]) -> bool {
 
 #[test]
 fn every_sample_passes_the_geometry_checks_of_its_composed_scene() {
+    if !renderer_for_tests() {
+        return;
+    }
     let root = generated();
     let cfg = set_config();
     let (assets, _) = builtin(SEED);
@@ -315,6 +322,9 @@ fn files_under(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
 
 #[test]
 fn the_same_seed_gives_the_same_bytes_with_one_job_or_two_and_a_rerun_resumes() {
+    if !renderer_for_tests() {
+        return;
+    }
     let cfg = |jobs| DatagenConfig {
         scenes: 3,
         seed: 11,
@@ -459,6 +469,9 @@ fn stub_server() -> (String, Arc<AtomicUsize>) {
 
 #[test]
 fn the_llm_matcher_asks_once_per_object_and_candidate_caches_and_validates() {
+    if !renderer_for_tests() {
+        return;
+    }
     let root = generated();
     let scenes: Vec<_> = (0..20)
         .map(|i| read_labels(&obs_path(root, SEED, i)).unwrap())
@@ -487,4 +500,74 @@ fn the_llm_matcher_asks_once_per_object_and_candidate_caches_and_validates() {
     let (again, sent) = llm_matches(&cfg, &tasks, &library).unwrap();
     assert_eq!((sent, count.load(Ordering::SeqCst)), (0, queries));
     assert_eq!(again, matches);
+}
+
+/// `--assets DIR`: the library `datagen assets` writes reads back with its annotations; a plain
+/// ACRONYM file (no `grasps/points`, as downloaded) gets the same grasp points from the §5.1
+/// ray on the mesh.
+#[test]
+fn a_library_folder_reads_back_and_plain_acronym_files_get_their_grasp_points() {
+    use graspmolmo_data::datagen::acronym::write_library;
+    use graspmolmo_data::datagen::antipodal::AntipodalConfig;
+    use graspmolmo_data::datagen::library::{read_library, read_tasks};
+    let dir = tempfile::tempdir().unwrap();
+    let procedural = builtin_assets();
+    let cfg = AntipodalConfig {
+        candidates: 2000,
+        max_grasps: 100,
+        ..AntipodalConfig::default()
+    };
+    let objects = write_library(dir.path(), &procedural, &cfg, 3).unwrap();
+    let read = read_library(dir.path()).unwrap();
+    assert_eq!(read.len(), procedural.len());
+    assert_eq!(
+        read_tasks(&dir.path().join("tasks.json")).unwrap(),
+        builtin_tasks(&procedural)
+    );
+    // The library is read in file-name order.
+    for asset in &read {
+        let obj = objects
+            .iter()
+            .find(|o| o.category == asset.category)
+            .unwrap();
+        assert_eq!(asset.object_id, obj.object_id);
+        let ids: Vec<usize> = asset.annotations.iter().map(|a| a.grasp_id).collect();
+        assert_eq!(ids, obj.sampled);
+        // Rewrite the grasp file as ACRONYM ships it: transforms, object file and scale only.
+        let f = hdf5_pure::File::open(&obj.h5).unwrap();
+        let transforms = f.dataset("grasps/transforms").unwrap().read_f64().unwrap();
+        let mesh_file = f.dataset("object/file").unwrap().read_string().unwrap();
+        let mut b = hdf5_pure::FileBuilder::new();
+        let mut g = b.create_group("grasps");
+        g.create_dataset("transforms")
+            .with_f64_data(&transforms)
+            .with_shape(&[(transforms.len() / 16) as u64, 4, 4]);
+        b.add_group(g.finish());
+        let mut o = b.create_group("object");
+        o.create_dataset("file")
+            .with_vlen_strings(&[mesh_file[0].as_str()])
+            .with_shape(&[]);
+        o.create_dataset("scale")
+            .with_f64_data(&[1.0])
+            .with_shape(&[]);
+        b.add_group(o.finish());
+        drop(f);
+        std::fs::write(&obj.h5, b.finish().unwrap()).unwrap();
+    }
+    let plain = read_library(dir.path()).unwrap();
+    for (a, b) in read.iter().zip(&plain) {
+        for (x, y) in a.annotations.iter().zip(&b.annotations) {
+            assert_eq!(x.pose, y.pose);
+            assert!(
+                length(sub(x.point, y.point)) < 1e-5,
+                "{} {}",
+                a.name(),
+                x.grasp_id
+            );
+        }
+    }
+    // A mesh named by a grasp file but missing is an error naming it.
+    std::fs::remove_dir_all(dir.path().join("meshes/Mug")).unwrap();
+    let e = read_library(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("Mug"), "{e}");
 }

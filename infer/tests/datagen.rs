@@ -7,6 +7,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Command;
 
+use graspmolmo_data::datagen::render::renderer_for_tests;
 use graspmolmo_data::datasets::prism::{Prism, Split, FAR_CLIP};
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
 
@@ -39,6 +40,9 @@ fn datagen(out: &Path) -> serde_json::Value {
 
 #[test]
 fn pointing_at_a_sample_selects_it_and_eval_prism_runs_on_the_output() {
+    if !renderer_for_tests() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("prism");
     let report = datagen(&data);
@@ -107,6 +111,9 @@ fn pointing_at_a_sample_selects_it_and_eval_prism_runs_on_the_output() {
 /// writes generates scenes whose obs carry that library's annotations and tasks.
 #[test]
 fn a_library_folder_generates_scenes_with_its_annotations() {
+    if !renderer_for_tests() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let lib = dir.path().join("library");
     run_ok(

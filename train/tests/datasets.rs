@@ -44,6 +44,28 @@ checkpoint_every = 2
     p
 }
 
+/// `graspmolmo-train inspect --count N --json`: its rows, checked to be `count`.
+fn inspect(config: &Path, count: usize) -> Vec<serde_json::Value> {
+    let o = bin()
+        .args([
+            "inspect",
+            "--count",
+            &count.to_string(),
+            "--json",
+            "--config",
+        ])
+        .arg(config)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), count);
+    rows
+}
+
 fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
     sha2::Sha256::digest(bytes)
@@ -59,17 +81,7 @@ fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
     let data = dir.path().join("datasets");
     copy_dir(&fixture("datasets"), &data);
     let cfg = config(dir.path(), &data);
-    let o = bin()
-        .args(["inspect", "--count", "24", "--json", "--config"])
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 24);
+    let rows = inspect(&cfg, 24);
     // The index's samples, by prompt + target.
     let mut prism: HashMap<(String, String), &serde_json::Value> = HashMap::new();
     for r in idx["prism"]["train_rows"].as_array().unwrap() {
@@ -140,12 +152,7 @@ fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
     }
     assert!(seen[0] > 0 && seen[1] > 0, "both sources drawn: {seen:?}");
     // The same order again (the sampler is seeded).
-    let again = bin()
-        .args(["inspect", "--count", "24", "--json", "--config"])
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    assert_eq!(again.stdout, o.stdout);
+    assert_eq!(inspect(&cfg, 24), rows);
     // Two steps on the two sources; the checkpoint is written.
     let o = bin()
         .arg("--config")
@@ -164,6 +171,9 @@ fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
 /// is one of the generated rows, with the target our PRISM reader builds from that row's obs.
 #[test]
 fn inspect_reads_a_generated_prism_set() {
+    if !graspmolmo_data::datagen::render::renderer_for_tests() {
+        return;
+    }
     use graspmolmo_data::datagen::{assets, pipeline, scene::SceneConfig};
     use graspmolmo_data::datasets::prism::{training_target, Prism, Split};
     let dir = tempfile::tempdir().unwrap();
@@ -220,18 +230,7 @@ max_steps = 1
     );
     let config = dir.path().join("run.toml");
     std::fs::write(&config, text).unwrap();
-    let o = bin()
-        .args(["inspect", "--count", "8", "--json", "--config"])
-        .arg(&config)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 8);
-    for r in &rows {
+    for r in &inspect(&config, 8) {
         assert!(r["error"].is_null(), "{r}");
         assert_eq!(
             (r["width"].as_u64(), r["height"].as_u64()),

@@ -1,5 +1,6 @@
 //! Reading a processed asset library (§3.2) into scene assets: `grasps/<Category>_<objId>.h5`
-//! (ACRONYM's file with `grasps/points` in the centroid frame and `grasps/sampled_idxs`), the
+//! (ACRONYM's file with `grasps/points` in the centroid frame; without them the annotated grasps'
+//! points are found by the §5.1 ray), the
 //! mesh its `object/file` names (Wavefront OBJ, one part per `g` group, scaled by
 //! `object/scale`), and the annotations (§3.3, every `annotations/*.json`) that say which grasps
 //! scenes use and how they are described. `Table` assets are supports, not objects, and are
@@ -7,6 +8,7 @@
 
 use std::path::Path;
 
+use super::acronym::grasp_point;
 use super::antipodal::ObjectFromGrasp;
 use super::mesh::PartMesh;
 use super::pipeline::{TaskGrasp, Tasks};
@@ -173,9 +175,15 @@ pub fn read_library(root: &Path) -> Result<Vec<SceneAsset>> {
         let transforms = read("grasps/transforms")?
             .read_f64()
             .map_err(|e| bad(h5, format!("grasps/transforms: {e}")))?;
-        let points = read("grasps/points")?
-            .read_f64()
-            .map_err(|e| bad(h5, format!("grasps/points: {e}")))?;
+        // `grasps/points` is what preprocessing adds; a plain ACRONYM file has none, and the
+        // points of its annotated grasps are then found here (§5.1 step 2).
+        let points = match file.dataset("grasps/points") {
+            Ok(d) => Some(
+                d.read_f64()
+                    .map_err(|e| bad(h5, format!("grasps/points: {e}")))?,
+            ),
+            Err(_) => None,
+        };
         let mesh_file = read("object/file")?
             .read_string()
             .map_err(|e| bad(h5, format!("object/file: {e}")))?
@@ -190,13 +198,14 @@ pub fn read_library(root: &Path) -> Result<Vec<SceneAsset>> {
             .filter(|s| s.is_finite() && *s > 0.0)
             .ok_or_else(|| bad(h5, "object/scale is not a positive number"))?;
         let n = transforms.len() / 16;
-        if transforms.len() != 16 * n || points.len() != 3 * n {
+        let points_ok = points.as_ref().is_none_or(|p| p.len() == 3 * n);
+        if transforms.len() != 16 * n || !points_ok {
             return Err(bad(
                 h5,
                 format!(
                     "grasps/transforms has {} values and grasps/points {}, not N x 16 and N x 3",
                     transforms.len(),
-                    points.len()
+                    points.as_ref().map_or(0, Vec::len)
                 ),
             ));
         }
@@ -207,6 +216,10 @@ pub fn read_library(root: &Path) -> Result<Vec<SceneAsset>> {
             *v = v.map(|c| c * scale);
         }
         let centroid = mesh.centroid();
+        let collider = match points {
+            Some(_) => None,
+            None => Some(mesh.collider()?),
+        };
         let mut anns = Vec::new();
         for a in ours {
             if a.grasp_id >= n {
@@ -220,15 +233,22 @@ pub fn read_library(root: &Path) -> Result<Vec<SceneAsset>> {
             });
             let pose = ObjectFromGrasp::from_matrix(m)
                 .map_err(|e| bad(h5, format!("grasp {}: {e}", a.grasp_id)))?;
-            let p = [0, 1, 2].map(|k| points[3 * a.grasp_id + k]);
-            if p.iter().any(|c| !c.is_finite()) {
-                tracing::warn!(file = %h5.display(), grasp = a.grasp_id, "annotated grasp without a grasp point (unsuccessful); skipped");
-                continue;
-            }
+            let point = match (&points, &collider) {
+                (Some(points), _) => {
+                    let p = [0, 1, 2].map(|k| points[3 * a.grasp_id + k]);
+                    if p.iter().any(|c| !c.is_finite()) {
+                        tracing::warn!(file = %h5.display(), grasp = a.grasp_id, "annotated grasp without a grasp point (unsuccessful); skipped");
+                        continue;
+                    }
+                    add(p, centroid)
+                }
+                (None, Some(c)) => grasp_point(c, &pose).0,
+                (None, None) => continue,
+            };
             anns.push(AssetAnnotation {
                 grasp_id: a.grasp_id,
                 pose,
-                point: add(p, centroid),
+                point,
                 grasp_description: a.grasp_description.clone(),
                 object_description: a.object_description.clone(),
             });

@@ -3,8 +3,8 @@
 //! does, the ids re-indexed to the 1-based `seg` of the visible nodes, and every visible grasp
 //! moved to the camera frame with its point and pixel.
 
-use super::render::{DrawCamera, DrawLights, DrawMesh, Frame, Renderer};
-use super::scene::{Scene, SceneAnnotation};
+use super::render::{DrawCamera, DrawLights, DrawMesh, Frame, Renderer, ShadowRegion};
+use super::scene::{NodeKind, Scene, SceneAnnotation};
 use crate::geometry::{Camera, Grasp, Transform};
 use crate::{DataError, Result};
 
@@ -60,6 +60,29 @@ pub fn draw_meshes(scene: &Scene) -> Vec<DrawMesh> {
         .collect()
 }
 
+/// The table and the objects: the geometry whose shadows are drawn.
+pub fn shadow_region(scene: &Scene) -> ShadowRegion {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for n in scene
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.kind, NodeKind::Support | NodeKind::Object(_)))
+    {
+        let (a, b) = n.mesh.bounds();
+        for k in 0..3 {
+            lo[k] = lo[k].min(a[k]);
+            hi[k] = hi[k].max(b[k]);
+        }
+    }
+    // Down to the floor, so that the table's shadow lands on it.
+    let lo = [lo[0], lo[1], lo[2].min(0.0)];
+    let centre = std::array::from_fn(|k| 0.5 * (lo[k] + hi[k]));
+    ShadowRegion {
+        centre,
+        radius: 0.5 * crate::vec3::length(crate::vec3::sub(hi, lo)) + 0.05,
+    }
+}
+
 /// A YAML string scalar, single-quoted.
 fn yaml_str(s: &str) -> String {
     format!("'{}'", s.replace('\'', "''"))
@@ -81,7 +104,7 @@ pub fn annot_yaml(a: &SceneAnnotation) -> String {
 
 /// Renders every view of `scene` (the scene is loaded into `renderer` first).
 pub fn observe(renderer: &mut Renderer, scene: &Scene) -> Result<Vec<ViewObservation>> {
-    renderer.load(&draw_meshes(scene))?;
+    renderer.load(&draw_meshes(scene), Some(shadow_region(scene)))?;
     let l = &scene.light;
     let lights = DrawLights {
         towards_light: l.direction,

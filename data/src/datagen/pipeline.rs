@@ -234,7 +234,7 @@ pub fn render_scenes(
                         let t = std::time::Instant::now();
                         let scene = compose(assets, &cfg.scene, cfg.seed, i)?;
                         timed(0, t);
-                        tracing::debug!(index = i, seed = scene.seed, id = %scene.scene_id, "scene");
+                        tracing::info!(index = i, seed = scene.seed, id = %scene.scene_id, "scene composed");
                         let r = match renderer.as_mut() {
                             Some(r) => r,
                             None => {

@@ -40,6 +40,17 @@ pub struct DrawLights {
     pub camera_point: f32,
 }
 
+/// The region whose geometry casts directional shadows (a sphere, world coordinates); geometry
+/// outside it is lit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShadowRegion {
+    pub centre: [f64; 3],
+    pub radius: f64,
+}
+
+/// Side of the directional shadow map, as pyrender's.
+const SHADOW_MAP: u32 = 2048;
+
 /// One rendered frame, row-major from the top-left pixel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
@@ -61,8 +72,15 @@ struct Uniforms {
     light_dir: vec4<f32>, // towards the light, world
     light_rgb: vec4<f32>, // colour x intensity; w = camera point light intensity
     cam_pos: vec4<f32>,
+    // The shadow map's orthographic frame: rows u, v, w (w towards the light), centre c; radius.
+    shadow_u: vec4<f32>,
+    shadow_v: vec4<f32>,
+    shadow_w: vec4<f32>,
+    shadow_c: vec4<f32>,  // w = radius (0: no shadows)
 };
 @group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(1) var shadow_map: texture_depth_2d;
+@group(0) @binding(2) var shadow_sampler: sampler_comparison;
 
 struct VIn {
     @location(0) pos: vec3<f32>,
@@ -84,6 +102,19 @@ struct FOut {
     @location(2) depth: f32,
 };
 
+// Light-space (u, v in [-1, 1], depth in [0, 1], 0 nearest the light) of a world point.
+fn light_space(p: vec3<f32>) -> vec3<f32> {
+    let q = p - u.shadow_c.xyz;
+    let r = max(u.shadow_c.w, 1e-6);
+    return vec3<f32>(dot(q, u.shadow_u.xyz) / r, dot(q, u.shadow_v.xyz) / r, (r - dot(q, u.shadow_w.xyz)) / (2.0 * r));
+}
+
+@vertex
+fn vs_shadow(v: VIn) -> @builtin(position) vec4<f32> {
+    let l = light_space(v.pos);
+    return vec4<f32>(l.x, l.y, l.z, 1.0);
+}
+
 @vertex
 fn vs(v: VIn) -> VOut {
     let p = u.cam_from_world * vec4<f32>(v.pos, 1.0);
@@ -101,6 +132,26 @@ fn vs(v: VIn) -> VOut {
     return o;
 }
 
+// Share of the directional light reaching `p` (3x3 PCF over the shadow map).
+fn lit(p: vec3<f32>, n: vec3<f32>, l: vec3<f32>) -> f32 {
+    if (u.shadow_c.w <= 0.0) { return 1.0; }
+    let s = light_space(p);
+    if (abs(s.x) > 1.0 || abs(s.y) > 1.0 || s.z > 1.0 || s.z < 0.0) { return 1.0; }
+    let uv = vec2<f32>(0.5 + 0.5 * s.x, 0.5 - 0.5 * s.y);
+    // Bias: two texels along the surface's slope, in depth units.
+    let texel = 2.0 / f32(textureDimensions(shadow_map).x);
+    let slope = sqrt(max(1.0 - dot(n, l) * dot(n, l), 0.0)) / max(dot(n, l), 0.05);
+    let bias = (texel * (1.0 + 2.0 * slope)) * 0.5;
+    var sum = 0.0;
+    for (var dy = -1; dy <= 1; dy++) {
+        for (var dx = -1; dx <= 1; dx++) {
+            let o = vec2<f32>(f32(dx), f32(dy)) * texel * 0.5;
+            sum += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + o, s.z - bias);
+        }
+    }
+    return sum / 9.0;
+}
+
 @fragment
 fn fs(i: VOut) -> FOut {
     let to_cam = u.cam_pos.xyz - i.world;
@@ -110,7 +161,10 @@ fn fs(i: VOut) -> FOut {
     if (dot(n, v) < 0.0) { n = -n; }
     let l = normalize(u.light_dir.xyz);
     let pi = 3.14159265;
-    let radiance = u.light_rgb.xyz * max(dot(n, l), 0.0) + vec3<f32>(u.light_rgb.w / d2) * max(dot(n, v), 0.0);
+    let ndl = max(dot(n, l), 0.0);
+    var shade = 0.0;
+    if (ndl > 0.0) { shade = lit(i.world, n, l); }
+    let radiance = u.light_rgb.xyz * ndl * shade + vec3<f32>(u.light_rgb.w / d2) * max(dot(n, v), 0.0);
     let lin = i.color * (0.04 + radiance / pi);
     var o: FOut;
     o.color = vec4<f32>(pow(clamp(lin, vec3<f32>(0.0), vec3<f32>(1.0)), vec3<f32>(1.0 / 2.2)), 1.0);
@@ -138,10 +192,30 @@ struct Uniforms {
     light_dir: [f32; 4],
     light_rgb: [f32; 4],
     cam_pos: [f32; 4],
+    shadow_u: [f32; 4],
+    shadow_v: [f32; 4],
+    shadow_w: [f32; 4],
+    shadow_c: [f32; 4],
 }
 
 fn render_error(e: impl std::fmt::Display) -> DataError {
     DataError::Datagen(format!("renderer: {e}"))
+}
+
+/// For test suites: whether a renderer can start here. Without one the caller's test prints
+/// `SKIPPED` and passes, unless `GRASPMOLMO_REQUIRE_RENDERER` is set (as `.ci/run` does), which
+/// turns the missing renderer into a failure.
+pub fn renderer_for_tests() -> bool {
+    match Renderer::new(1, 1) {
+        Ok(_) => true,
+        Err(e) if std::env::var_os("GRASPMOLMO_REQUIRE_RENDERER").is_some() => {
+            panic!("GRASPMOLMO_REQUIRE_RENDERER is set: {e}")
+        }
+        Err(e) => {
+            eprintln!("SKIPPED: {e}");
+            false
+        }
+    }
 }
 
 /// An offscreen renderer of a fixed size with one scene loaded.
@@ -149,8 +223,15 @@ pub struct Renderer {
     device: wgpu::Device,
     queue: wgpu::Queue,
     pipeline: wgpu::RenderPipeline,
+    shadow_pipeline: wgpu::RenderPipeline,
     uniforms: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
+    shadow_bind_group: wgpu::BindGroup,
+    shadow_map: wgpu::Texture,
+    shadow_region: Option<ShadowRegion>,
+    /// The light direction the shadow map holds (it depends on the light and the scene, not on
+    /// the view, so it is drawn once per scene and light).
+    shadow_drawn: std::cell::Cell<Option<[u32; 3]>>,
     targets: [wgpu::Texture; 4],
     readback: [wgpu::Buffer; 3],
     vertices: Option<(wgpu::Buffer, u32)>,
@@ -201,22 +282,50 @@ impl Renderer {
             label: Some("scene"),
             source: wgpu::ShaderSource::Wgsl(SHADER.into()),
         });
+        let uniform_entry = wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
         let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: None,
-            entries: &[wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
+            entries: &[
+                uniform_entry,
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Depth,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
                 },
-                count: None,
-            }],
+                wgpu::BindGroupLayoutEntry {
+                    binding: 2,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison),
+                    count: None,
+                },
+            ],
+        });
+        let shadow_bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: None,
+            entries: &[uniform_entry],
         });
         let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: None,
             bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let shadow_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&shadow_bgl)],
             immediate_size: 0,
         });
         let attributes =
@@ -263,15 +372,87 @@ impl Renderer {
             multiview_mask: None,
             cache: None,
         });
+        let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("shadow"),
+            layout: Some(&shadow_layout),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_shadow"),
+                compilation_options: Default::default(),
+                buffers: &[Some(wgpu::VertexBufferLayout {
+                    array_stride: std::mem::size_of::<Vertex>() as u64,
+                    step_mode: wgpu::VertexStepMode::Vertex,
+                    attributes: &attributes,
+                })],
+            },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                cull_mode: None,
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_TEST,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
         let uniforms = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("uniforms"),
             size: std::mem::size_of::<Uniforms>() as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        let shadow_map = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("shadow map"),
+            size: wgpu::Extent3d {
+                width: SHADOW_MAP,
+                height: SHADOW_MAP,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: DEPTH_TEST,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+            view_formats: &[],
+        });
+        let shadow_view = shadow_map.create_view(&Default::default());
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("shadow"),
+            address_mode_u: wgpu::AddressMode::ClampToEdge,
+            address_mode_v: wgpu::AddressMode::ClampToEdge,
+            mag_filter: wgpu::FilterMode::Nearest,
+            min_filter: wgpu::FilterMode::Nearest,
+            compare: Some(wgpu::CompareFunction::LessEqual),
+            ..Default::default()
+        });
         let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &bgl,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: uniforms.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::TextureView(&shadow_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::Sampler(&sampler),
+                },
+            ],
+        });
+        let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &shadow_bgl,
             entries: &[wgpu::BindGroupEntry {
                 binding: 0,
                 resource: uniforms.as_entire_binding(),
@@ -313,8 +494,13 @@ impl Renderer {
             device,
             queue,
             pipeline,
+            shadow_pipeline,
             uniforms,
             bind_group,
+            shadow_bind_group,
+            shadow_map,
+            shadow_region: None,
+            shadow_drawn: std::cell::Cell::new(None),
             targets,
             readback,
             vertices: None,
@@ -326,7 +512,10 @@ impl Renderer {
     }
 
     /// Uploads the meshes of a scene (replacing the previous one). Normals are per triangle.
-    pub fn load(&mut self, meshes: &[DrawMesh]) -> Result<()> {
+    /// Geometry inside `shadows` casts and receives the directional light's shadows.
+    pub fn load(&mut self, meshes: &[DrawMesh], shadows: Option<ShadowRegion>) -> Result<()> {
+        self.shadow_region = shadows.filter(|r| r.radius > 0.0 && r.radius.is_finite());
+        self.shadow_drawn.set(None);
         let mut vertices = Vec::new();
         for m in meshes {
             if m.colors.len() != m.triangles.len() {
@@ -388,8 +577,24 @@ impl Renderer {
             m[3][r] = -(0..3).map(|k| t[k][r] * t[k][3]).sum::<f64>() as f32;
         }
         m[3][3] = 1.0;
-        let d = lights.towards_light;
+        let d = crate::vec3::unit(lights.towards_light);
+        // The shadow frame: w towards the light, u and v across it.
+        let helper = if d[2].abs() < 0.9 {
+            [0.0, 0.0, 1.0]
+        } else {
+            [1.0, 0.0, 0.0]
+        };
+        let su = crate::vec3::unit(crate::vec3::cross(helper, d));
+        let sv = crate::vec3::cross(d, su);
+        let f4 = |a: [f64; 3], w: f64| [a[0] as f32, a[1] as f32, a[2] as f32, w as f32];
+        let (centre, radius) = self
+            .shadow_region
+            .map_or(([0.0; 3], 0.0), |r| (r.centre, r.radius));
         let u = Uniforms {
+            shadow_u: f4(su, 0.0),
+            shadow_v: f4(sv, 0.0),
+            shadow_w: f4(d, 0.0),
+            shadow_c: f4(centre, radius),
             cam_from_world: m,
             intr: [camera.fx, camera.fy, camera.cx, camera.cy].map(|x| x as f32),
             size: [
@@ -415,6 +620,32 @@ impl Renderer {
             .map(|t| t.create_view(&Default::default()))
             .collect();
         let mut encoder = self.device.create_command_encoder(&Default::default());
+        let light_key = [d[0] as f32, d[1] as f32, d[2] as f32].map(f32::to_bits);
+        if self.shadow_region.is_some() && self.shadow_drawn.get() != Some(light_key) {
+            self.shadow_drawn.set(Some(light_key));
+            let view = self.shadow_map.create_view(&Default::default());
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("shadow"),
+                color_attachments: &[],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &view,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Store,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            if let Some((buffer, n)) = &self.vertices {
+                pass.set_pipeline(&self.shadow_pipeline);
+                pass.set_bind_group(0, &self.shadow_bind_group, &[]);
+                pass.set_vertex_buffer(0, buffer.slice(..));
+                pass.draw(0..*n, 0..1);
+            }
+        }
         {
             let attach = |view, clear| {
                 Some(wgpu::RenderPassColorAttachment {
@@ -515,9 +746,10 @@ mod tests {
     /// A square facing the camera at z = 2 covering the image centre.
     #[test]
     fn a_square_in_front_of_the_camera_has_its_depth_and_id() {
-        let Ok(mut r) = Renderer::new(64, 48) else {
-            panic!("no Vulkan adapter: install mesa-vulkan-drivers libvulkan1");
-        };
+        if !renderer_for_tests() {
+            return;
+        }
+        let mut r = Renderer::new(64, 48).unwrap();
         let mesh = DrawMesh {
             positions: vec![
                 [-0.5, -0.5, 2.0],
@@ -529,7 +761,7 @@ mod tests {
             colors: vec![[0.5, 0.2, 0.1]; 2],
             id: 7,
         };
-        r.load(&[mesh]).unwrap();
+        r.load(&[mesh], None).unwrap();
         let cam = DrawCamera {
             world_from_camera: [
                 [1.0, 0.0, 0.0, 0.0],
@@ -570,5 +802,62 @@ mod tests {
         }
         let again = r.render(&cam, &lights).unwrap();
         assert_eq!(f, again);
+    }
+
+    /// A small square in front of a wall, lit from the camera's left: its shadow falls to the
+    /// right on the wall, which is darker there than on the left.
+    #[test]
+    fn an_occluder_casts_its_shadow_along_the_light() {
+        if !renderer_for_tests() {
+            return;
+        }
+        let mut r = Renderer::new(64, 48).unwrap();
+        let quad = |h: f64, z: f64, id: u32| DrawMesh {
+            positions: vec![[-h, -h, z], [h, -h, z], [h, h, z], [-h, h, z]],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            colors: vec![[0.6, 0.6, 0.6]; 2],
+            id,
+        };
+        let region = ShadowRegion {
+            centre: [0.0, 0.0, 2.75],
+            radius: 1.5,
+        };
+        r.load(&[quad(2.0, 3.0, 1), quad(0.1, 2.5, 2)], Some(region))
+            .unwrap();
+        let cam = DrawCamera {
+            world_from_camera: [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+            fx: 40.0,
+            fy: 40.0,
+            cx: 32.0,
+            cy: 24.0,
+            znear: 0.05,
+            zfar: 100.0,
+        };
+        let lights = DrawLights {
+            towards_light: [-1.0, 0.0, -1.0],
+            directional: [8.0, 8.0, 8.0],
+            camera_point: 0.0,
+        };
+        let f = r.render(&cam, &lights).unwrap();
+        // The wall at x = +0.5 (u = 32 + 40 * 0.5 / 3) is in the square's shadow, at x = -0.5
+        // it is lit.
+        let (shadowed, lit) = (24 * 64 + 39, 24 * 64 + 25);
+        assert_eq!((f.ids[shadowed], f.ids[lit]), (1, 1));
+        assert!(
+            (f.rgb[3 * shadowed] as f64) < 0.6 * f.rgb[3 * lit] as f64,
+            "shadowed {} lit {}",
+            f.rgb[3 * shadowed],
+            f.rgb[3 * lit]
+        );
+        // Without a shadow region both are lit alike.
+        r.load(&[quad(2.0, 3.0, 1), quad(0.1, 2.5, 2)], None)
+            .unwrap();
+        let f = r.render(&cam, &lights).unwrap();
+        assert_eq!(f.rgb[3 * shadowed], f.rgb[3 * lit]);
     }
 }

@@ -780,7 +780,7 @@ fn arrange(
         intensity,
         direction: [inc.sin() * az.cos(), inc.sin() * az.sin(), inc.cos()],
     };
-    tracing::debug!(index, seed, objects = placed.len(), "scene composed");
+    tracing::debug!(index, seed, objects = placed.len(), "arrangement accepted");
     Ok(Some(Scene {
         index,
         seed,
