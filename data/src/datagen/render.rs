@@ -724,26 +724,9 @@ impl Renderer {
 mod tests {
     use super::*;
 
-    /// A square facing the camera at z = 2 covering the image centre.
-    #[test]
-    fn a_square_in_front_of_the_camera_has_its_depth_and_id() {
-        if !renderer_for_tests() {
-            return;
-        }
-        let mut r = Renderer::new(64, 48).unwrap();
-        let mesh = DrawMesh {
-            positions: vec![
-                [-0.5, -0.5, 2.0],
-                [0.5, -0.5, 2.0],
-                [0.5, 0.5, 2.0],
-                [-0.5, 0.5, 2.0],
-            ],
-            triangles: vec![[0, 1, 2], [0, 2, 3]],
-            colors: vec![[0.5, 0.2, 0.1]; 2],
-            id: 7,
-        };
-        r.load(&[mesh], None).unwrap();
-        let cam = DrawCamera {
+    /// The camera of these tests: at the origin, looking along +z, 64x48 pixels.
+    fn camera() -> DrawCamera {
+        DrawCamera {
             world_from_camera: [
                 [1.0, 0.0, 0.0, 0.0],
                 [0.0, 1.0, 0.0, 0.0],
@@ -756,7 +739,29 @@ mod tests {
             cy: 24.0,
             znear: 0.05,
             zfar: 100.0,
-        };
+        }
+    }
+
+    /// A square of half side `h` at depth `z`, facing the camera.
+    fn square(h: f64, z: f64, id: u32, color: [f32; 3]) -> DrawMesh {
+        DrawMesh {
+            positions: vec![[-h, -h, z], [h, -h, z], [h, h, z], [-h, h, z]],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            colors: vec![color; 2],
+            id,
+        }
+    }
+
+    /// A square facing the camera at z = 2 covering the image centre.
+    #[test]
+    fn a_square_in_front_of_the_camera_has_its_depth_and_id() {
+        if !renderer_for_tests() {
+            return;
+        }
+        let mut r = Renderer::new(64, 48).unwrap();
+        let mesh = square(0.5, 2.0, 7, [0.5, 0.2, 0.1]);
+        r.load(&[mesh], None).unwrap();
+        let cam = camera();
         let lights = DrawLights {
             towards_light: [0.0, 0.0, -1.0],
             directional: [3.0, 3.0, 3.0],
@@ -793,32 +798,14 @@ mod tests {
             return;
         }
         let mut r = Renderer::new(64, 48).unwrap();
-        let quad = |h: f64, z: f64, id: u32| DrawMesh {
-            positions: vec![[-h, -h, z], [h, -h, z], [h, h, z], [-h, h, z]],
-            triangles: vec![[0, 1, 2], [0, 2, 3]],
-            colors: vec![[0.6, 0.6, 0.6]; 2],
-            id,
-        };
+        let quad = |h, z, id| square(h, z, id, [0.6, 0.6, 0.6]);
         let region = ShadowRegion {
             centre: [0.0, 0.0, 2.75],
             radius: 1.5,
         };
         r.load(&[quad(2.0, 3.0, 1), quad(0.1, 2.5, 2)], Some(region))
             .unwrap();
-        let cam = DrawCamera {
-            world_from_camera: [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
-            fx: 40.0,
-            fy: 40.0,
-            cx: 32.0,
-            cy: 24.0,
-            znear: 0.05,
-            zfar: 100.0,
-        };
+        let cam = camera();
         let lights = DrawLights {
             towards_light: [-1.0, 0.0, -1.0],
             directional: [8.0, 8.0, 8.0],
