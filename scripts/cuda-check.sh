@@ -4,8 +4,9 @@
 # CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
 # links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
 # and a driver stub. Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). `.ci/run` runs it
-# with --no-link (cold: ~8 min on 2 cores, most of it nvcc on candle's kernels, ~1-2 min once
-# its target folder is cached; a link build compiles the workspace once more).
+# with --no-link (cold: ~8 min on 2 cores with a target folder of its own, most of it nvcc on
+# candle's kernels, ~1-2 min once that folder is cached; a link build compiles the workspace once
+# more).
 #   scripts/cuda-check.sh [--no-link]   # CUDA_COMPUTE_CAP=80 ... for PTX that newer GPUs JIT
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,7 +15,9 @@ source scripts/cuda-env.sh
 set -euo pipefail
 # Its own target folder beside the toolkit cache: the kernels' nvcc build (most of a cold check)
 # is kept between runs and clones on this machine, and the CPU build's target/ is left alone.
-export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-$venv/target}"
+# A caller that names CARGO_TARGET_DIR (CI: the cached folder of the test build) shares it: the
+# proc macros and build scripts of that build are reused, and the nvcc output is kept there.
+export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-${CARGO_TARGET_DIR:-$venv/target}}"
 cargo check --locked --workspace --all-targets \
     --features graspmolmo-model/cuda,graspmolmo-train/nccl
 if [ "${1:-}" = "--no-link" ]; then

@@ -23,10 +23,10 @@ fi
 nvidia-smi -L
 export GRASPMOLMO_TEST_DEVICE=cuda
 t0=$(date +%s)
-cargo test --locked -p graspmolmo-tests --features graspmolmo-model/cuda --test molmo_parity
-cargo test --locked -p graspmolmo-train --features nccl --test parity
+cargo test --locked -p graspmolmo-tests --features graspmolmo-model/cuda --test integration molmo_parity::
+cargo test --locked -p graspmolmo-train --features nccl --test integration parity::
 # The CLI picks the GPU by itself (a cuda build's default device): the pointer fixture's answer.
-cargo test --locked -p graspmolmo-infer --features graspmolmo-model/cuda --test predict
+cargo test --locked -p graspmolmo-infer --features graspmolmo-model/cuda --test integration predict::
 cargo run --locked --release -p graspmolmo-train --features cuda --example bench_step -- tiny 3
 if [ "$gpus" -ge 2 ]; then
     out="$(mktemp -d)"

@@ -128,7 +128,27 @@ fn prism_with_the_pointer_model_follows_the_matcher_and_the_index() {
             .abs()
             < 1e-12
     );
-    assert_eq!(s["failures"]["missing_scene"], ts["n_failures"]);
+    // Failures counted by reason, as the index lists them (missing_scene, corrupt_hdf5, ...).
+    let mut by_reason: BTreeMap<String, u64> = BTreeMap::new();
+    for f in ts["failures"].as_array().unwrap() {
+        *by_reason
+            .entry(f["reason"].as_str().unwrap().into())
+            .or_default() += 1;
+    }
+    assert_eq!(
+        by_reason.values().sum::<u64>(),
+        ts["n_failures"].as_u64().unwrap()
+    );
+    let reported: BTreeMap<String, u64> = s["failures"]
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .map(|(k, v)| (k.clone(), v.as_u64().unwrap()))
+                .filter(|(_, n)| *n > 0)
+                .collect()
+        })
+        .unwrap_or_default();
+    assert_eq!(reported, by_reason, "{s}");
     for (cat, (n, c)) in by_cat {
         assert_eq!(
             s["groups"][&cat]["samples"].as_u64().unwrap() as usize,
@@ -335,7 +355,11 @@ fn a_killed_run_resumes_to_the_same_summary() {
         .unwrap();
     std::io::Write::write_all(&mut f, br#"{"row": 17, "scene_id": "ab"#).unwrap();
     drop(f);
-    assert!(!killed.join("summary.json").exists() || before.lines().count() == 19);
+    let n_rows = read_json("datasets/datasets.json")["prism"]["test_rows"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert!(!killed.join("summary.json").exists() || before.lines().count() == n_rows);
     let mut resume = eval(&args, &data_dir, &killed);
     resume.arg("--resume");
     run_ok(resume);

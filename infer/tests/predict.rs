@@ -283,14 +283,28 @@ fn quantized_folders_are_validated() {
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("truncated: tensor model."), "{err}");
 
+    // A config that declares one layer fewer than the file holds: the last block's tensors are
+    // named as unexpected (the layer count is the fixture's, read from its config).
     let fewer = copy("fewer-layers");
-    let cfg = std::fs::read_to_string(fewer.join("config.json")).unwrap();
-    let cfg = cfg.replace("\"num_hidden_layers\": 2", "\"num_hidden_layers\": 1");
-    std::fs::write(fewer.join("config.json"), cfg).unwrap();
+    let mut cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(fewer.join("config.json")).unwrap()).unwrap();
+    let layers = cfg["num_hidden_layers"]
+        .as_u64()
+        .expect("num_hidden_layers");
+    assert!(layers >= 1, "the fixture model needs at least one layer");
+    cfg["num_hidden_layers"] = (layers - 1).into();
+    std::fs::write(
+        fewer.join("config.json"),
+        serde_json::to_vec_pretty(&cfg).unwrap(),
+    )
+    .unwrap();
     let (code, err) = run(&fewer, &[]);
     assert_eq!(code, Some(2), "{err}");
+    let last = layers - 1;
     assert!(
-        err.contains("unexpected tensor model.transformer.blocks.1.att_proj.weight"),
+        err.contains(&format!(
+            "unexpected tensor model.transformer.blocks.{last}.att_proj.weight"
+        )),
         "{err}"
     );
 
@@ -625,8 +639,14 @@ fn bad_inputs_follow_another_fixture_set() {
     }
     let png = RgbImage::from_raw(w, h, rgb).unwrap().encode_png().unwrap();
     std::fs::write(gm.join("rgb.png"), png).unwrap();
+    // The test's name inside the one integration binary: `predict::bad_inputs_exit_with_code_2`.
+    let name = module_path!().split_once("::").map_or("", |(_, m)| m);
     let out = Command::new(std::env::current_exe().unwrap())
-        .args(["bad_inputs_exit_with_code_2", "--exact", "--nocapture"])
+        .args([
+            &format!("{name}::bad_inputs_exit_with_code_2"),
+            "--exact",
+            "--nocapture",
+        ])
         .env("GRASPMOLMO_FIXTURES", alt.path())
         .env(CHILD, "1")
         .output()

@@ -53,6 +53,25 @@ pub fn read_json(rel: impl AsRef<Path>) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
+/// A float of a fixture JSON file: a number, or one of the strings `"nan"`, `"inf"`, `"-inf"`
+/// the fixture sets write for non-finite values (strict JSON has no literal for them).
+pub fn json_f64(v: &serde_json::Value) -> f64 {
+    if let Some(x) = v.as_f64() {
+        return x;
+    }
+    match v.as_str() {
+        Some("nan") => f64::NAN,
+        Some("inf") => f64::INFINITY,
+        Some("-inf") => f64::NEG_INFINITY,
+        _ => panic!("expected a number or \"nan\"/\"inf\"/\"-inf\", found {v}"),
+    }
+}
+
+/// Equal floats, where NaN equals NaN (a reference that returned NaN must give NaN here).
+pub fn same_f64(a: f64, b: f64) -> bool {
+    a == b || (a.is_nan() && b.is_nan())
+}
+
 /// Copies a folder tree (tests work on writable copies of fixture datasets).
 pub fn copy_dir(src: &Path, dst: &Path) {
     std::fs::create_dir_all(dst).unwrap_or_else(|e| panic!("{}: {e}", dst.display()));
@@ -71,7 +90,11 @@ pub fn copy_dir(src: &Path, dst: &Path) {
 /// gets `image_default_input_size` and the matching `image_num_pos`).
 pub fn tiny_config_with_crop(px: usize) -> serde_json::Value {
     let mut cfg = read_json("molmo-tiny/config.json");
-    let grid = px / 14;
+    let patch = graspmolmo_model::Config::from_json(&cfg.to_string())
+        .expect("molmo-tiny/config.json parses")
+        .vision
+        .image_patch_size;
+    let grid = px / patch;
     let o = cfg["vision_backbone_override"]
         .as_object_mut()
         .expect("molmo-tiny/config.json has a vision_backbone_override object");

@@ -105,9 +105,20 @@ fn prism_scenes_views_and_obs_equal_the_index() {
     }
     assert!(data.index.cache_path.as_ref().unwrap().starts_with(&root));
     for s in idx["prism"]["scenes"].as_array().unwrap() {
-        let scene = data.scene(s["scene_path"].as_str().unwrap()).unwrap();
-        let member = data.index.get(s["scene_path"].as_str().unwrap()).unwrap();
+        let path = s["scene_path"].as_str().unwrap();
+        let member = data.index.get(path).unwrap();
         assert_eq!(member.size, s["n_bytes"].as_u64().unwrap());
+        if s["corrupt"].as_bool() == Some(true) {
+            // An unreadable scene (the index lists no views): a typed error naming the scene.
+            let err = data
+                .scene(path)
+                .and_then(|scene| scene.view_ids())
+                .expect_err(path);
+            assert_eq!(err.code(), "corrupt_hdf5", "{path}: {err}");
+            assert!(err.to_string().contains(path), "{err}");
+            continue;
+        }
+        let scene = data.scene(path).unwrap();
         let views = s["views"].as_array().unwrap();
         let ids: Vec<String> = views
             .iter()

@@ -70,13 +70,23 @@ fn corrupt_header_names_the_file() {
 #[test]
 fn missing_unexpected_and_misshapen_tensors_are_listed_together() {
     let dir = tiny_copy();
+    let cfg = graspmolmo_model::Config::from_file(dir.path().join("config.json")).unwrap();
     let mut t = tensors(dir.path());
-    let gone = "model.transformer.blocks.1.ff_norm.weight";
-    t.remove(gone).unwrap();
+    // The last block's norm weight goes missing; its shape is the fixture's (hidden size).
+    let gone = format!(
+        "model.transformer.blocks.{}.ff_norm.weight",
+        cfg.num_hidden_layers - 1
+    );
+    let gone_shape = t.remove(&gone).unwrap().dims().to_vec();
+    assert_eq!(gone_shape, vec![cfg.hidden_size]);
+    // The pad embeddings get one row too many.
     let bent = "model.vision_backbone.pad_embed";
+    let expected = t[bent].dims().to_vec();
+    let mut found = expected.clone();
+    found[0] += 1;
     t.insert(
         bent.into(),
-        Tensor::zeros((3, 64), DType::BF16, &Device::Cpu).unwrap(),
+        Tensor::zeros(found.as_slice(), DType::BF16, &Device::Cpu).unwrap(),
     );
     t.insert(
         "model.extra.weight".into(),
@@ -89,13 +99,13 @@ fn missing_unexpected_and_misshapen_tensors_are_listed_together() {
     };
     assert_eq!(problems.len(), 3, "{err}");
     assert!(problems.contains(&Mismatch::Missing {
-        name: gone.into(),
-        shape: vec![24]
+        name: gone.clone(),
+        shape: gone_shape
     }));
     assert!(problems.contains(&Mismatch::WrongShape {
         name: bent.into(),
-        expected: vec![2, 64],
-        found: vec![3, 64]
+        expected,
+        found
     }));
     assert!(problems.contains(&Mismatch::Unexpected {
         name: "model.extra.weight".into(),
@@ -103,7 +113,7 @@ fn missing_unexpected_and_misshapen_tensors_are_listed_together() {
     }));
     let msg = err.to_string();
     assert!(
-        msg.contains(gone) && msg.contains(bent) && msg.contains("model.extra.weight"),
+        msg.contains(&gone) && msg.contains(bent) && msg.contains("model.extra.weight"),
         "{msg}"
     );
 }
@@ -227,21 +237,27 @@ fn config_without_a_required_field_names_it() {
 
 #[test]
 fn vision_overrides_set_the_crop_size_and_reject_unknown_fields() {
-    let mut cfg = graspmolmo_tests::tiny_config_with_crop(112);
+    let fixture_cfg =
+        graspmolmo_model::Config::from_file(fixture("molmo-tiny/config.json")).unwrap();
+    let patch = fixture_cfg.vision.image_patch_size;
+    let px = 8 * patch;
+    let mut cfg = graspmolmo_tests::tiny_config_with_crop(px);
     let c = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap();
-    assert_eq!(c.vision.image_default_input_size, [112, 112]);
-    assert_eq!(c.vision.pooled_per_crop(), 16);
+    assert_eq!(c.vision.image_default_input_size, [px, px]);
+    // 8x8 patches pooled in windows of the fixture's pooling size.
+    let (ph, pw) = (c.vision.image_pooling_h, c.vision.image_pooling_w);
+    assert_eq!(c.vision.pooled_per_crop(), (8 / ph) * (8 / pw));
     assert_eq!(
-        c.vision.image_emb_dim, 32,
+        c.vision.image_emb_dim, fixture_cfg.vision.image_emb_dim,
         "the other overrides still apply"
     );
 
     // Positions that do not match the crop's patches, and a misspelt field, are errors.
-    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(577);
+    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(8 * 8 + 2);
     let e = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap_err();
     assert!(e.to_string().contains("image_num_pos"), "{e}");
-    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(65);
-    cfg["vision_backbone_override"]["image_input_size"] = serde_json::json!([112, 112]);
+    cfg["vision_backbone_override"]["image_num_pos"] = serde_json::json!(8 * 8 + 1);
+    cfg["vision_backbone_override"]["image_input_size"] = serde_json::json!([px, px]);
     let e = graspmolmo_model::Config::from_json(&cfg.to_string()).unwrap_err();
     assert!(e.to_string().contains("image_input_size"), "{e}");
 }
@@ -250,11 +266,15 @@ fn vision_overrides_set_the_crop_size_and_reject_unknown_fields() {
 fn bad_image_inputs_are_typed_errors() {
     let model = load(&fixture("molmo-tiny")).unwrap();
     let dev = Device::Cpu;
+    // Crop sizes from the fixture's vision config (576 patches of 588 values and 144 pooled
+    // cells for the 336-pixel crops of Molmo-7B-D).
+    let v = &model.config().vision;
+    let (patches, patch_dim, pooled) = (v.patches_per_crop(), v.patch_dim(), v.pooled_per_crop());
     let ids: Vec<u32> = vec![151643, 152064, 152066, 152065, 2657];
 
     // Images of the wrong shape.
-    let images = Tensor::zeros((1, 576, 500), DType::F32, &dev).unwrap();
-    let inputs = ImageInputs::single(images, None, &[-100; 144]).unwrap();
+    let images = Tensor::zeros((1, patches, patch_dim - 1), DType::F32, &dev).unwrap();
+    let inputs = ImageInputs::single(images, None, &vec![-100; pooled]).unwrap();
     let err = model.encode_image(&inputs).unwrap_err();
     assert!(
         matches!(err, ModelError::Shape { what: "images", .. }),
@@ -262,9 +282,9 @@ fn bad_image_inputs_are_typed_errors() {
     );
 
     // Masks that do not match the images.
-    let images = Tensor::zeros((1, 576, 588), DType::F32, &dev).unwrap();
-    let masks = Tensor::ones((2, 576), DType::F32, &dev).unwrap();
-    let inputs = ImageInputs::single(images.clone(), Some(masks), &[-100; 144]).unwrap();
+    let images = Tensor::zeros((1, patches, patch_dim), DType::F32, &dev).unwrap();
+    let masks = Tensor::ones((2, patches), DType::F32, &dev).unwrap();
+    let inputs = ImageInputs::single(images.clone(), Some(masks), &vec![-100; pooled]).unwrap();
     let err = model.encode_image(&inputs).unwrap_err();
     assert!(
         matches!(
@@ -288,7 +308,7 @@ fn bad_image_inputs_are_typed_errors() {
     ));
 
     // An image_input_idx entry past the sequence.
-    let mut idx = vec![-100i64; 144];
+    let mut idx = vec![-100i64; pooled];
     idx[0] = 2;
     idx[1] = 5000;
     let inputs = ImageInputs::single(images.clone(), None, &idx).unwrap();
@@ -318,19 +338,16 @@ fn bad_image_inputs_are_typed_errors() {
         ModelError::ImageIndexDuplicate { value: 2 }
     ));
 
-    // Token ids outside the table, and an empty prompt.
+    // Token ids outside the table (its size from the config), and an empty prompt.
+    let past = model.config().total_vocab() as u32;
     let mut cache = model.new_cache();
     let err = model
-        .forward(&[vec![151643, 160000]], None, &mut cache)
+        .forward(&[vec![151643, past]], None, &mut cache)
         .unwrap_err();
     assert!(
         matches!(
             err,
-            ModelError::TokenOutOfRange {
-                id: 160000,
-                position: 1,
-                ..
-            }
+            ModelError::TokenOutOfRange { id, position: 1, .. } if id == past
         ),
         "{err}"
     );

@@ -5,35 +5,48 @@
 //! with the margins of our f32 model, which matches the reference within 1e-4), and for bf16/f16
 //! on candle's kernels the reference's greedy tokens exactly.
 //!
-//! Tolerances (measured worst in brackets): bf16 1% (0.7%); f16 1% (passes); q8 2% (1.0%);
-//! q4 10% (5.4%). The fixture is 24 wide, so q8/q4 quantize only its 64-wide `ff_out` matrices
-//! (rows must be a multiple of 32) and keep the rest in f32. A random model's logits have
-//! near-ties everywhere: quantized greedy decoding may take another token where the reference's
-//! margin is below the quantization error, so only bf16 and f16 must reproduce the whole greedy
-//! sequence, and bf16 only on candle's kernels: oneDNN's AMX products (feature `onednn`) sum in
-//! another order, which flips near-ties of this random model (e.g. at the second generated token
-//! of the text prompt) while every clear position agrees (the trained pointer fixture's answer
-//! is checked in every format in `infer/tests/predict.rs`).
+//! Tolerances come from the format's error bound, not from one fixture set: bf16 and f16 round
+//! activations at about six places per decoder layer and three outside the layers (n = 6L + 3),
+//! each off by up to the unit roundoff u (2^-8 for bf16, 2^-11 for f16) of the value, uniformly;
+//! the errors add like a random walk with a standard deviation of `sqrt(n / 3) * u` relative to
+//! the largest logit, and we allow two of them (bf16 on the 2-layer public fixture: 1.75%,
+//! measured 0.7%; on another random 2-layer model 1.006%).
+//! q8 2% (measured 1.0%) and q4 10% (5.4%): the fixture is 24 wide, so q8/q4 quantize only its
+//! 64-wide `ff_out` matrices (rows must be a multiple of 32) and keep the rest in f32, whatever
+//! the layer count. A random model's logits have near-ties everywhere: a format may take another
+//! token where the reference's top-2 margin is below its error, so tokens are compared only where
+//! the margin is wider than twice the tolerance, and a freely generated sequence only up to the
+//! reference's first step that is not that clear (after it, the two sequences may part). oneDNN's
+//! AMX products (feature `onednn`) sum in another order, which flips such near-ties too (the
+//! trained pointer fixture's answer is checked in every format in `infer/tests/predict.rs`).
 
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use graspmolmo_model::{
-    bf16_kernels, Bf16Kernels, EncodedImage, GenerationConfig, Molmo, Quantization, WeightFormat,
-};
+use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, Quantization, WeightFormat};
 use graspmolmo_tests::{
     f32s, fixture, i64s, load_safetensors as load, tiny_image_prompt, u32s, TinyImagePrompt,
 };
 
-/// The formats under test and their logit tolerance (fraction of the largest |logit|).
+/// Activation roundings on the way to the logits of a model with `layers` decoder layers: six per
+/// layer (the two norms, attention scores and output, the MLP product, the residual adds) and
+/// the embedding, the image features and the final norm.
+fn roundings(layers: usize) -> f32 {
+    (6 * layers + 3) as f32
+}
+
+/// The formats under test and their logit tolerance (fraction of the largest |logit|) for the
+/// fixture model's layer count (module doc).
 fn formats() -> [(WeightFormat, f32); 4] {
+    let cfg = graspmolmo_model::Config::from_file(fixture("molmo-tiny/config.json")).unwrap();
+    let sd = (roundings(cfg.num_hidden_layers) / 3.0).sqrt();
     let q = |q| WeightFormat {
         dtype: DType::F32,
         quantization: Some(q),
     };
     [
-        (DType::BF16.into(), 0.01),
-        (DType::F16.into(), 0.01),
+        (DType::BF16.into(), 2.0 * sd * 2f32.powi(-8)),
+        (DType::F16.into(), 2.0 * sd * 2f32.powi(-11)),
         (q(Quantization::Q8), 0.02),
         (q(Quantization::Q4), 0.10),
     ]
@@ -101,15 +114,9 @@ fn check_clear_argmax(
     checked
 }
 
-/// Whether `format` must give the reference's whole greedy sequence (see the module doc).
-fn exact_greedy(format: WeightFormat) -> bool {
-    format.quantization.is_none()
-        && (format.dtype != DType::BF16 || bf16_kernels() == Bf16Kernels::Candle)
-}
-
 /// Teacher forced over the prompt and the reference's greedy tokens `want`: wherever our f32
 /// model's top-1 logit leads its runner-up by more than twice the tolerance, `model`'s argmax
-/// is the reference's next token. Returns how many generated positions were that clear.
+/// is the reference's next token. Returns, per generated position, whether it was that clear.
 fn check_generated_argmax(
     model: &Molmo,
     ids: &[u32],
@@ -117,7 +124,7 @@ fn check_generated_argmax(
     want: &[u32],
     tol: f32,
     what: &str,
-) -> usize {
+) -> Vec<bool> {
     let f32_model = Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).unwrap();
     let full: Vec<u32> = ids.iter().chain(&want[..want.len() - 1]).copied().collect();
     let rows = |m: &Molmo| -> Vec<Vec<f32>> {
@@ -136,7 +143,7 @@ fn check_generated_argmax(
             .unwrap()
     };
     let (reference, ours) = (rows(&f32_model), rows(model));
-    let mut clear = 0;
+    let mut clear = Vec::with_capacity(want.len());
     for (j, (r, o)) in reference.iter().zip(&ours).enumerate() {
         let mut sorted = r.clone();
         sorted.sort_by(|a, b| b.total_cmp(a));
@@ -146,16 +153,38 @@ fn check_generated_argmax(
             want[j],
             "{what}: our f32 at generated token {j}"
         );
-        if sorted[0] - sorted[1] > 2.0 * tol * scale {
-            clear += 1;
+        let is_clear = sorted[0] - sorted[1] > 2.0 * tol * scale;
+        if is_clear {
             assert_eq!(
                 graspmolmo_model::generation::argmax(o),
                 want[j],
                 "{what}: argmax at generated token {j}"
             );
         }
+        clear.push(is_clear);
     }
     clear
+}
+
+/// Free-running greedy decoding (the KV-cache path) gives the reference's tokens up to its
+/// first step whose margin is within the format's error; returns how many were compared.
+fn check_greedy_prefix(
+    model: &Molmo,
+    ids: &[u32],
+    image: Option<&EncodedImage>,
+    want: &[u32],
+    clear: &[bool],
+    what: &str,
+) -> usize {
+    let cfg = GenerationConfig {
+        max_new_tokens: want.len(),
+        stop_tokens: vec![],
+        ..Default::default()
+    };
+    let tokens = model.generate(ids, image, &cfg).unwrap().tokens;
+    let n = clear.iter().position(|c| !c).unwrap_or(want.len());
+    assert_eq!(tokens[..n], want[..n], "{what}: greedy tokens");
+    n
 }
 
 #[test]
@@ -174,16 +203,12 @@ fn text_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
             .unwrap();
         check_logits(&model, &hidden, &refs, tol, &what);
         let _clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
-        check_generated_argmax(&model, &ids, None, &want, tol, &what);
-        if exact_greedy(format) {
-            let cfg = GenerationConfig {
-                max_new_tokens: want.len(),
-                stop_tokens: vec![],
-                ..Default::default()
-            };
-            let tokens = model.generate(&ids, None, &cfg).unwrap().tokens;
-            assert_eq!(tokens, want, "{what}");
-        }
+        let clear = check_generated_argmax(&model, &ids, None, &want, tol, &what);
+        let n = check_greedy_prefix(&model, &ids, None, &want, &clear, &what);
+        eprintln!(
+            "{what}: greedy tokens equal for the first {n} of {} (tolerance {tol})",
+            want.len()
+        );
     }
 }
 
@@ -204,20 +229,14 @@ fn image_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
         check_logits(&model, &hidden, &refs, tol, &what);
         let clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
         assert!(clear > 0, "{what}: no position with a clear margin");
-        let generated = check_generated_argmax(&model, &ids, Some(&image), &want, tol, &what);
+        let clear = check_generated_argmax(&model, &ids, Some(&image), &want, tol, &what);
+        let n = check_greedy_prefix(&model, &ids, Some(&encoded), &want, &clear, &what);
         eprintln!(
-            "{what}: {generated} of {} generated tokens with a clear margin",
+            "{what}: {} of {} generated tokens with a clear margin, greedy equal for the first {n} \
+             (tolerance {tol})",
+            clear.iter().filter(|c| **c).count(),
             want.len()
         );
-        if exact_greedy(format) {
-            let cfg = GenerationConfig {
-                max_new_tokens: want.len(),
-                stop_tokens: vec![],
-                ..Default::default()
-            };
-            let gen = model.generate(&ids, Some(&encoded), &cfg).unwrap();
-            assert_eq!(gen.tokens, want, "{what}");
-        }
     }
 }
 

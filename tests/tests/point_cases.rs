@@ -2,7 +2,7 @@
 
 use graspmolmo_data::points::{format_points, grasp_description, graspmolmo_target, parse_points};
 use graspmolmo_data::{parse_point, Point, PointParse};
-use graspmolmo_tests::read_json;
+use graspmolmo_tests::{json_f64, read_json, same_f64};
 
 #[test]
 fn parse_cases_match_the_reference() {
@@ -33,18 +33,23 @@ fn parse_cases_match_the_reference() {
                 other => panic!("unknown exception {other}"),
             }
         } else {
+            // Expected values may be non-finite (written "nan" / "inf" in the fixture JSON).
             let p = got.point().unwrap_or_else(|| panic!("{text:?}: {got:?}"));
-            assert_eq!(
+            let (wx, wy) = (json_f64(&want[0]), json_f64(&want[1]));
+            assert!(
+                same_f64(p.x, wx) && same_f64(p.y, wy),
+                "{text:?}: {:?} vs {:?}",
                 [p.x, p.y],
-                [want[0].as_f64().unwrap(), want[1].as_f64().unwrap()],
-                "{text:?}"
+                [wx, wy]
             );
             let px = &case["pixels_640x480"];
             let (u, v) = p.to_pixels(640, 480);
-            assert_eq!(
+            let (wu, wv) = (json_f64(&px[0]), json_f64(&px[1]));
+            assert!(
+                same_f64(u, wu) && same_f64(v, wv),
+                "{text:?} pixels: {:?} vs {:?}",
                 [u, v],
-                [px[0].as_f64().unwrap(), px[1].as_f64().unwrap()],
-                "{text:?} pixels"
+                [wu, wv]
             );
         }
     }

@@ -173,13 +173,39 @@ fn one_batch_overfits_and_the_checkpoint_loads_for_inference_with_the_same_logit
     cfg.optim.alpha_f = 1.0;
     let mut run = Run::new(cfg, None, &Device::Cpu).unwrap();
     let summary = run.train(None, false).unwrap();
-    let last = *losses(&dir.path().join("out")).last().unwrap();
-    assert!(
-        last.1 < 0.05,
-        "loss after {} steps: {}",
-        summary.steps,
-        last.1
+    let losses = losses(&dir.path().join("out"));
+    let (first, last) = (losses[0].1, losses.last().unwrap().1);
+    // Overfitting one example means answering it with its target: greedy decoding of the
+    // example's prompt gives the trained target text, token for token. (A loss threshold holds
+    // for one set of random fixture weights by luck; this holds for any that can learn.)
+    let example = run.sources[0].get(0).unwrap();
+    let message = &example.messages[0];
+    let inputs = run
+        .processor
+        .process(&example.image.load().unwrap(), &message.prompt)
+        .unwrap();
+    let model = &run.model.model;
+    let image = graspmolmo_infer::inputs::image_inputs(&inputs, &Device::Cpu).unwrap();
+    let encoded = model.encode_image(&image).unwrap();
+    let target_ids = run.processor.tokenizer.encode(&message.target).unwrap();
+    let gen = model
+        .generate(
+            &inputs.input_ids,
+            Some(&encoded),
+            &graspmolmo_model::GenerationConfig {
+                max_new_tokens: target_ids.len() + 8,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let answer = run.processor.tokenizer.decode(&gen.tokens, true).unwrap();
+    assert_eq!(
+        answer.trim(),
+        message.target.trim(),
+        "greedy answer after {} steps (loss {first} -> {last})",
+        summary.steps
     );
+    assert!(last < first, "loss {first} -> {last}");
 
     // The checkpoint opens with the inference loader and gives the in-memory model's logits.
     let ckpt = summary.last_checkpoint.unwrap();

@@ -415,14 +415,21 @@ fn a_robot_lost_mid_motion_is_a_communication_error_and_the_log_survives() {
 /// Acceptance 5: 20 executes in a row on one server, all of them complete. (With the approach
 /// as chained stop-and-go moves at half the acceleration limit, about one in 20 tripped a
 /// `*_discontinuity` reflex here after late cycles; see `PlanConfig::acceleration_safety`.)
+/// `GRASPMOLMO_FR3_SOAK=N` sets the count (CI runs fewer; the full soak is the default).
 #[test]
 fn twenty_executes_in_a_row_all_succeed() {
     let Some(pred) = prediction() else { return };
     let Some(_sim) = FrankaSim::start(&SimOptions::default()) else {
         return;
     };
+    let runs: usize = match std::env::var("GRASPMOLMO_FR3_SOAK") {
+        Ok(n) => n
+            .parse()
+            .expect("GRASPMOLMO_FR3_SOAK takes a count of executes"),
+        Err(_) => 20,
+    };
     let mut failures = Vec::new();
-    for i in 0..20 {
+    for i in 0..runs {
         prepare();
         let o = execute(pred, None, &[]).output().unwrap();
         let ok = o.status.code() == Some(0) && report(&o)["status"] == "executed";
@@ -430,6 +437,9 @@ fn twenty_executes_in_a_row_all_succeed() {
             failures.push(format!("run {}: {}", i + 1, text(&o)));
         }
     }
-    eprintln!("franka-sim: {}/20 executes succeeded", 20 - failures.len());
+    eprintln!(
+        "franka-sim: {}/{runs} executes succeeded",
+        runs - failures.len()
+    );
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
