@@ -164,32 +164,31 @@ if [ "$install" = 1 ]; then
 fi
 rm -f "$peers_log"
 
-# Two groups of tests wait on one shared peer each and run one test at a time: the franka-sim
-# tests (one server on fixed ports; mostly waiting on the simulated arm's real-time motion) and
-# the mpirun tests (one 2-rank job at a time). Inside the crates' own binaries each would hold
-# one of cargo's test threads blocked on the other's lock, so they run beside the rest instead,
-# as their own processes (one after the other), while cargo runs everything else.
-serial_groups() {
-    local infer train rc=0
+# Two groups of tests wait on one shared peer each and run one test at a time: the mpirun tests
+# (one 2-rank job at a time) and the franka-sim tests (one server on fixed ports). Inside the
+# crates' own binaries each held one of cargo's two test threads blocked on the other's lock, so
+# they run as their own processes instead: the mpirun group beside `cargo test` (which skips both
+# groups), then the franka-sim group alone, since its arm runs in real time and a fault test
+# (the robot lost 0.5 s into a motion) needs the executor's 1 kHz loop on a core of its own.
+run_tests() {
+    local log rc=0 infer train pid=""
     infer="$(integration_bin infer)"
     train="$(integration_bin train)"
-    (cd infer && "$infer" fr3_sim:: --test-threads 1) || rc=$?
-    if [ -n "$FEATURES" ] && [[ "$FEATURES" == *mpi* ]]; then
-        (cd train && "$train" distributed:: --test-threads 1) || rc=$?
-    fi
-    return $rc
-}
-run_tests() {
-    local log rc=0
     log="$(mktemp)"
-    ( serial_groups ) > "$log" 2>&1 &
-    local pid=$!
+    if [[ "$FEATURES" == *mpi* ]]; then
+        ( cd train && "$train" distributed:: --test-threads 1 ) > "$log" 2>&1 &
+        pid=$!
+    fi
     cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} -- \
         --skip fr3_sim:: --skip distributed:: || rc=$?
-    wait "$pid" || rc=$?
-    echo "---- the serial groups (franka-sim, mpirun) ----"
-    cat "$log"
+    if [ -n "$pid" ]; then
+        wait "$pid" || rc=$?
+        echo "---- the mpirun group (train: distributed::) ----"
+        cat "$log"
+    fi
     rm -f "$log"
+    echo "---- the franka-sim group (infer: fr3_sim::) ----"
+    ( cd infer && "$infer" fr3_sim:: --test-threads 1 ) || rc=$?
     return $rc
 }
 GRASPMOLMO_ONEDNN=0 step test run_tests
