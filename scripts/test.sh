@@ -46,13 +46,20 @@ done
 cache="${GRASPMOLMO_TEST_CACHE:-$HOME/.cache/graspmolmo}"
 FEATURES="graspmolmo-train/mpi"
 
+# ---- What the machine has (asked before installing, and again to choose features) -----------
+have_mpi() { command -v mpicc >/dev/null 2>&1 && command -v mpirun >/dev/null 2>&1; }
+# bindgen needs libclang.so itself (libclang-cpp.so, which Mesa's LLVM brings, does not do).
+have_libclang() { ldconfig -p | grep -qE 'libclang(-[0-9.]+)?\.so'; }
+have_dnnl() { [ -f /usr/include/oneapi/dnnl/dnnl.hpp ]; }
+have_lavapipe() { ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1; }
+
 # ---- Debian packages: one update and one install for everything missing ----------------------
 apt_needed() {
     local missing=()
-    command -v mpirun >/dev/null 2>&1 || missing+=(openmpi-bin libopenmpi-dev)
-    ldconfig -p | grep -qE 'libclang(-[0-9.]+)?\.so' || missing+=(libclang-dev)
-    [ -f /usr/include/oneapi/dnnl/dnnl.hpp ] || missing+=(libdnnl-dev)
-    ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1 || missing+=(mesa-vulkan-drivers libvulkan1)
+    have_mpi || missing+=(openmpi-bin libopenmpi-dev)
+    have_libclang || missing+=(libclang-dev)
+    have_dnnl || missing+=(libdnnl-dev)
+    have_lavapipe || missing+=(mesa-vulkan-drivers libvulkan1)
     python3 -m venv --help >/dev/null 2>&1 && python3 -c 'import ensurepip' 2>/dev/null \
         || missing+=(python3-venv)
     python3 -m pip --version >/dev/null 2>&1 || missing+=(python3-pip)
@@ -104,14 +111,14 @@ if [ "$install" = 1 ]; then
 fi
 
 # Without Open MPI and libclang the trainer builds without `mpi` (its mpirun tests compile out).
-if ! command -v mpicc >/dev/null 2>&1 || ! ldconfig -p | grep -qE 'libclang(-[0-9.]+)?\.so'; then
+if ! have_mpi || ! have_libclang; then
     echo "warning: no Open MPI/libclang: building without graspmolmo-train/mpi"
     FEATURES=""
 fi
 # oneDNN is compiled into the same build and chosen at run time (GRASPMOLMO_ONEDNN=0 keeps
 # candle's kernels, the default build's path), so its tests need no second build.
 onednn=0
-if [ -f /usr/include/oneapi/dnnl/dnnl.hpp ]; then
+if have_dnnl; then
     onednn=1
     FEATURES="${FEATURES:+$FEATURES,}graspmolmo-model/onednn"
 else
@@ -158,7 +165,7 @@ if [ "$install" = 1 ]; then
     GRASPMOLMO_FRANKA_SIM="$(cat "$cache/franka-sim.path")"
     export GRASPMOLMO_FRANKA_SIM
     # With the renderer installed, the datagen tests fail without it instead of skipping.
-    if ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1; then
+    if have_lavapipe; then
         export GRASPMOLMO_REQUIRE_RENDERER=1
     fi
 fi
