@@ -4,9 +4,9 @@
 # CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
 # links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
 # and a driver stub. Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). `.ci/run` runs it
-# with --no-link (cold: ~8 min on 2 cores with a target folder of its own, most of it nvcc on
-# candle's kernels, ~1-2 min once that folder is cached; a link build compiles the workspace once
-# more).
+# with --no-link through scripts/test.sh, beside the tests (cold on 2 cores: most of it nvcc on
+# candle's kernels, ~9 min of CPU; a minute or two once the target folder has them; a link build
+# compiles the workspace once more).
 #   scripts/cuda-check.sh [--no-link]   # CUDA_COMPUTE_CAP=80 ... for PTX that newer GPUs JIT
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,6 +18,9 @@ set -euo pipefail
 # A caller that names CARGO_TARGET_DIR (CI: the cached folder of the test build) shares it: the
 # proc macros and build scripts of that build are reused, and the nvcc output is kept there.
 export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-${CARGO_TARGET_DIR:-$venv/target}}"
+# candle-kernels' build script (cudaforge) runs nvcc on half the cores by default: one on a
+# 2-core machine, 532 s for its kernels there; all cores halve that.
+export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"
 cargo check --locked --workspace --all-targets \
     --features graspmolmo-model/cuda,graspmolmo-train/nccl
 if [ "${1:-}" = "--no-link" ]; then

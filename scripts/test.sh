@@ -17,14 +17,17 @@
 # The Python installs run in the background while cargo builds.
 #
 # Steps, each with a timing line `[timing] STEP: N s`:
-#   build     one build of every test target with `graspmolmo-train/mpi` and
-#             `graspmolmo-model/onednn` (so the distributed and oneDNN tests need no second
-#             workspace build: one more feature changes the features of ~90 shared dependencies)
-#   test      `cargo test --workspace` with those features and GRASPMOLMO_ONEDNN=0 (candle's
-#             kernels, the default build's path): every unit and integration test
-#   onednn    the unit tests and the Molmo parity/format tests again with oneDNN on
-#   variant   the fixture-driven tests again on a second fixture set derived from the first with
-#             other edge cases (scripts/make_fixture_variant.py; docs/testing.md)
+#   build       one build of every test target with `graspmolmo-train/mpi` and
+#               `graspmolmo-model/onednn` (so the distributed and oneDNN tests need no second
+#               workspace build: one more feature changes the features of ~90 shared
+#               dependencies), and the doc tests
+#   test        every unit and integration test executable of that build, run as `cargo test`
+#               runs them, with GRASPMOLMO_ONEDNN=0 (candle's kernels, the default build's path)
+#   onednn      the unit tests and the Molmo parity/format tests again with oneDNN on
+#   variant     the fixture-driven tests again on a second fixture set derived from the first
+#               with other edge cases (scripts/make_fixture_variant.py; docs/testing.md)
+#   cuda-check  (--cuda-check) scripts/cuda-check.sh --no-link, started after the build and run
+#               beside the tests at the idle scheduling class; this step is its remaining wait
 # Environment: GRASPMOLMO_FR3_SOAK (executes in the FR3 soak test; default 20) and the variables
 # of docs/testing.md pass through.
 set -euo pipefail
@@ -125,25 +128,45 @@ else
     echo "SKIPPED: the onednn steps (no libdnnl-dev)"
 fi
 
-# The build also tells where each test binary is (for the groups run beside the others below).
+# The build also tells where each test executable is: the steps below run them directly (as
+# `cargo test` would: each in its package's folder), so no step after the build waits on cargo's
+# lock of the target folder, which the CUDA check holds while it runs beside them.
 build_tests() {
     cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --no-run \
         --message-format=json-render-diagnostics > "$bins_json"
+    # Doc tests are compiled by rustdoc when they run: here, before the target folder is shared.
+    cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --doc
 }
 bins_json="$(mktemp)"
 step build build_tests
-# The integration binary of a crate (its path from the build's messages).
-integration_bin() {
+# The test executables of the build, one `DIR<TAB>EXE` line each: every unit-test executable
+# (`all`), the libraries' (`lib`), the crates' `integration` binaries (`integration`), or one
+# crate's (`integration:CRATE`, the crate's folder name).
+test_bins() {
     python3 - "$bins_json" "$1" <<'PY'
-import json, sys
+import json, os, sys
+which = sys.argv[2]
 for line in open(sys.argv[1]):
     m = json.loads(line)
-    if (m.get("reason") == "compiler-artifact" and m["target"]["name"] == "integration"
-            and m["target"]["kind"] == ["test"]
-            and m["manifest_path"].endswith("/" + sys.argv[2] + "/Cargo.toml")
-            and m.get("executable")):
-        print(m["executable"])
+    if m.get("reason") != "compiler-artifact" or not m.get("executable") or not m["profile"]["test"]:
+        continue
+    kind, crate = m["target"]["kind"], os.path.basename(os.path.dirname(m["manifest_path"]))
+    if (which == "all" or (which == "lib" and "lib" in kind)
+            or (which == "integration" and m["target"]["name"] == "integration")
+            or (which == "integration:" + crate and m["target"]["name"] == "integration")):
+        print(os.path.dirname(m["manifest_path"]) + "\t" + m["executable"])
 PY
+}
+# Runs the executables `test_bins WHICH` lists with the test harness arguments ARGS, every one
+# even after a failure (like `cargo test --no-fail-fast`); the status of the last that failed.
+run_bins() {
+    local which=$1 dir exe rc=0
+    shift
+    while IFS=$'\t' read -r dir exe; do
+        echo "     Running $exe (in ${dir#"$PWD"/})"
+        ( cd "$dir" && "$exe" "$@" ) || rc=$?
+    done < <(test_bins "$which")
+    return $rc
 }
 
 if [ "$install" = 1 ]; then
@@ -171,23 +194,35 @@ if [ "$install" = 1 ]; then
 fi
 rm -f "$peers_log"
 
+# The CUDA compile check runs from here on beside the tests at the idle scheduling class: it
+# only takes CPU time the tests leave (the franka-sim group, mostly waiting on the simulated arm
+# in real time; the last test of each binary), so the tests see an otherwise idle machine. Its
+# toolkit wheels were installed with the other peers.
+if [ "$cuda" = 1 ]; then
+    idle() {
+        if chrt --idle 0 true 2>/dev/null; then chrt --idle 0 "$@"; else nice -n 19 "$@"; fi
+    }
+    cuda_log="$(mktemp)"
+    t_cuda=$(date +%s)
+    ( idle bash scripts/cuda-check.sh --no-link ) > "$cuda_log" 2>&1 &
+    cuda_pid=$!
+fi
+
+
 # Two groups of tests wait on one shared peer each and run one test at a time: the mpirun tests
 # (one 2-rank job at a time) and the franka-sim tests (one server on fixed ports). Inside the
-# crates' own binaries each held one of cargo's two test threads blocked on the other's lock, so
-# they run as their own processes instead: the mpirun group beside `cargo test` (which skips both
-# groups), then the franka-sim group alone, since its arm runs in real time and a fault test
+# crates' own binaries each held one of the two test threads blocked on the other's lock, so
+# they run as their own processes instead: the mpirun group beside the other tests (which skip
+# both groups), then the franka-sim group alone, since its arm runs in real time and a fault test
 # (the robot lost 0.5 s into a motion) needs the executor's 1 kHz loop on a core of its own.
 run_tests() {
-    local log rc=0 infer train pid=""
-    infer="$(integration_bin infer)"
-    train="$(integration_bin train)"
+    local log rc=0 pid=""
     log="$(mktemp)"
     if [[ "$FEATURES" == *mpi* ]]; then
-        ( cd train && "$train" distributed:: --test-threads 1 ) > "$log" 2>&1 &
+        run_bins integration:train distributed:: --test-threads 1 > "$log" 2>&1 &
         pid=$!
     fi
-    cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} -- \
-        --skip fr3_sim:: --skip distributed:: || rc=$?
+    run_bins all --skip fr3_sim:: --skip distributed:: || rc=$?
     if [ -n "$pid" ]; then
         wait "$pid" || rc=$?
         echo "---- the mpirun group (train: distributed::) ----"
@@ -195,7 +230,7 @@ run_tests() {
     fi
     rm -f "$log"
     echo "---- the franka-sim group (infer: fr3_sim::) ----"
-    ( cd infer && "$infer" fr3_sim:: --test-threads 1 ) || rc=$?
+    run_bins integration:infer fr3_sim:: --test-threads 1 || rc=$?
     return $rc
 }
 GRASPMOLMO_ONEDNN=0 step test run_tests
@@ -203,22 +238,26 @@ GRASPMOLMO_ONEDNN=0 step test run_tests
 # bf16/f32 products through oneDNN (where the CPU has AVX512-BF16; elsewhere candle's kernels
 # again): the unit tests, its kernels' among them, and the parity tests of every format.
 if [ "$onednn" = 1 ]; then
-    step onednn cargo test --workspace --locked --features "$FEATURES" --lib
-    step onednn-parity cargo test --workspace --locked --features "$FEATURES" \
-        --test integration -- molmo_formats:: molmo_parity::
+    step onednn run_bins lib
+    step onednn-parity run_bins integration molmo_formats:: molmo_parity::
 fi
 
 # The fixture-driven tests on a second fixture set of the same layout (other failure reasons, a
 # corrupt scene, non-finite expected values, another layer count): nothing rebuilds.
 variant="$(mktemp -d)"
 python3 scripts/make_fixture_variant.py "$variant/fixtures"
-GRASPMOLMO_ONEDNN=0 GRASPMOLMO_FIXTURES="$variant/fixtures" step variant cargo test --workspace --locked \
-    ${FEATURES:+--features "$FEATURES"} --test integration -- \
+GRASPMOLMO_ONEDNN=0 GRASPMOLMO_FIXTURES="$variant/fixtures" step variant run_bins integration \
     datasets:: point_cases:: grasp_match_cases:: eval:: predict:: cli:: molmo_errors::
-rm -rf "$variant" "$bins_json"
+rm -rf "$variant"
 
-# The GPU features compile (no GPU here): every crate with `cuda` and the trainer's `nccl`.
+# The GPU features compile (no GPU here): the check started after the build, waited for here.
 if [ "$cuda" = 1 ]; then
-    step cuda-check bash scripts/cuda-check.sh --no-link
+    rc=0
+    step cuda-check wait "$cuda_pid" || rc=$?
+    cat "$cuda_log"
+    echo "[timing] cuda-check (beside the tests, idle class): $(( $(date +%s) - t_cuda )) s since started"
+    rm -f "$cuda_log"
+    [ "$rc" = 0 ] || { timing_summary; exit "$rc"; }
 fi
+rm -f "$bins_json"
 timing_summary
