@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Compile-checks the GPU features on a machine without a GPU: every crate and target of the
+# Compile-checks the GPU features on a machine without a GPU: every library and binary of the
 # workspace with `cuda` (candle's CUDA kernels, quantized ones included, compiled by nvcc for
 # CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
 # links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
@@ -21,7 +21,9 @@ export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-${CARGO_TARGET_DIR:-$venv/tar
 # candle-kernels' build script (cudaforge) runs nvcc on half the cores by default: one on a
 # 2-core machine, 532 s for its kernels there; all cores halve that.
 export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"
-cargo check --locked --workspace --all-targets \
+# The libraries and binaries: the tests, examples and dev-dependencies hold no GPU code (they
+# run on the CPU; `--all-targets` would check every library a second time in test mode).
+cargo check --locked --workspace --lib --bins \
     --features graspmolmo-model/cuda,graspmolmo-train/nccl
 if [ "${1:-}" = "--no-link" ]; then
     echo "cuda-check: ok (cuda and nccl compiled; not linked)"
