@@ -195,8 +195,8 @@ fi
 rm -f "$peers_log"
 
 # The CUDA compile check runs from here on beside the tests at the idle scheduling class: it
-# only takes CPU time the tests leave (the franka-sim group, mostly waiting on the simulated arm
-# in real time; the last test of each binary), so the tests see an otherwise idle machine. Its
+# only takes CPU time the tests leave (the last tests of each binary, the mpirun group's waits),
+# so the tests see an otherwise idle machine; it is paused while the franka-sim group runs. Its
 # toolkit wheels were installed with the other peers.
 if [ "$cuda" = 1 ]; then
     idle() {
@@ -204,9 +204,15 @@ if [ "$cuda" = 1 ]; then
     }
     cuda_log="$(mktemp)"
     t_cuda=$(date +%s)
-    ( idle bash scripts/cuda-check.sh --no-link ) > "$cuda_log" 2>&1 &
+    # In a process group of its own (setsid), so that it can be paused as a whole.
+    ( exec setsid bash -c "$(declare -f idle); idle bash scripts/cuda-check.sh --no-link" ) \
+        > "$cuda_log" 2>&1 &
     cuda_pid=$!
 fi
+# Pauses (STOP) or resumes (CONT) the CUDA check, if it still runs.
+cuda_signal() {
+    if [ -n "${cuda_pid:-}" ]; then kill "-$1" -- "-$cuda_pid" 2>/dev/null || true; fi
+}
 
 
 # Two groups of tests wait on one shared peer each and run one test at a time: the mpirun tests
@@ -229,8 +235,13 @@ run_tests() {
         cat "$log"
     fi
     rm -f "$log"
+    # The franka-sim group on an otherwise idle machine: the CUDA check is paused meanwhile (the
+    # lost-robot test found no logged states 0.5 s into the motion beside it once, at the idle
+    # class, and once beside the other tests).
     echo "---- the franka-sim group (infer: fr3_sim::) ----"
+    cuda_signal STOP
     run_bins integration:infer fr3_sim:: --test-threads 1 || rc=$?
+    cuda_signal CONT
     return $rc
 }
 GRASPMOLMO_ONEDNN=0 step test run_tests
