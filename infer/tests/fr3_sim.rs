@@ -376,6 +376,9 @@ fn a_robot_lost_mid_motion_is_a_communication_error_and_the_log_survives() {
         return;
     };
     prepare();
+    // `prepare` moved the arm home: its motion is already in the server's log. The stop must
+    // come 0.5 s into a motion of `execute`, so wait for one more.
+    let earlier = sim.log_count("Motion started");
     let log = sim.dir().join("lost.mcap");
     let child = execute(pred, Some(&log), &[])
         .stdout(std::process::Stdio::piped())
@@ -383,7 +386,11 @@ fn a_robot_lost_mid_motion_is_a_communication_error_and_the_log_survives() {
         .spawn()
         .unwrap();
     assert!(
-        sim.wait_for_log("Motion started", std::time::Duration::from_secs(60)),
+        sim.wait_for_log_count(
+            "Motion started",
+            earlier + 1,
+            std::time::Duration::from_secs(60)
+        ),
         "no motion started:\n{}",
         sim.log_text()
     );

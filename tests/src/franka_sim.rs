@@ -148,11 +148,22 @@ impl FrankaSim {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
 
-    /// Waits (up to `timeout`) until the server's log contains `needle`.
-    pub fn wait_for_log(&self, needle: &str, timeout: std::time::Duration) -> bool {
+    /// How often `needle` occurs in the server's log so far.
+    pub fn log_count(&self, needle: &str) -> usize {
+        self.log_text().matches(needle).count()
+    }
+
+    /// Waits (up to `timeout`) until `needle` occurs at least `count` times in the server's log (a motion of the
+    /// client under test rather than an earlier one, e.g. of `graspmolmo robot home`).
+    pub fn wait_for_log_count(
+        &self,
+        needle: &str,
+        count: usize,
+        timeout: std::time::Duration,
+    ) -> bool {
         let t = std::time::Instant::now();
         while t.elapsed() < timeout {
-            if self.log_text().contains(needle) {
+            if self.log_count(needle) >= count {
                 return true;
             }
             std::thread::sleep(std::time::Duration::from_millis(100));
