@@ -152,8 +152,7 @@ for line in open(sys.argv[1]):
         continue
     kind, crate = m["target"]["kind"], os.path.basename(os.path.dirname(m["manifest_path"]))
     if (which == "all" or (which == "lib" and "lib" in kind)
-            or (which == "integration" and m["target"]["name"] == "integration")
-            or (which == "integration:" + crate and m["target"]["name"] == "integration")):
+            or (m["target"]["name"] == "integration" and which in ("integration", "integration:" + crate))):
         print(os.path.dirname(m["manifest_path"]) + "\t" + m["executable"])
 PY
 }
@@ -214,7 +213,6 @@ cuda_signal() {
     if [ -n "${cuda_pid:-}" ]; then kill "-$1" -- "-$cuda_pid" 2>/dev/null || true; fi
 }
 
-
 # Two groups of tests wait on one shared peer each and run one test at a time: the mpirun tests
 # (one 2-rank job at a time) and the franka-sim tests (one server on fixed ports). Inside the
 # crates' own binaries each held one of the two test threads blocked on the other's lock, so
@@ -235,9 +233,9 @@ run_tests() {
         cat "$log"
     fi
     rm -f "$log"
-    # The franka-sim group on an otherwise idle machine: the CUDA check is paused meanwhile (the
-    # lost-robot test found no logged states 0.5 s into the motion beside it once, at the idle
-    # class, and once beside the other tests).
+    # The franka-sim group on an otherwise idle machine: the CUDA check is paused meanwhile. (Its
+    # lost-robot test failed beside it once; the cause was a race in the test, since fixed, so
+    # the pause is a precaution that costs the check this group's idle time: docs/ci-timings.md.)
     echo "---- the franka-sim group (infer: fr3_sim::) ----"
     cuda_signal STOP
     run_bins integration:infer fr3_sim:: --test-threads 1 || rc=$?

@@ -153,8 +153,8 @@ impl FrankaSim {
         self.log_text().matches(needle).count()
     }
 
-    /// Waits (up to `timeout`) until `needle` occurs at least `count` times in the server's log (a motion of the
-    /// client under test rather than an earlier one, e.g. of `graspmolmo robot home`).
+    /// Waits (up to `timeout`) until `needle` occurs at least `count` times in the server's log
+    /// (a motion of the client under test rather than an earlier one, e.g. `robot home`'s).
     pub fn wait_for_log_count(
         &self,
         needle: &str,
