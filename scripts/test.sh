@@ -195,23 +195,16 @@ rm -f "$peers_log"
 
 # The CUDA compile check runs from here on beside the tests at the idle scheduling class: it
 # only takes CPU time the tests leave (the last tests of each binary, the mpirun group's waits),
-# so the tests see an otherwise idle machine; it is paused while the franka-sim group runs. Its
-# toolkit wheels were installed with the other peers.
+# so the tests see an otherwise idle machine. Its toolkit wheels were installed with the other peers.
 if [ "$cuda" = 1 ]; then
     idle() {
         if chrt --idle 0 true 2>/dev/null; then chrt --idle 0 "$@"; else nice -n 19 "$@"; fi
     }
     cuda_log="$(mktemp)"
     t_cuda=$(date +%s)
-    # In a process group of its own (setsid), so that it can be paused as a whole.
-    ( exec setsid bash -c "$(declare -f idle); idle bash scripts/cuda-check.sh --no-link" ) \
-        > "$cuda_log" 2>&1 &
+    idle bash scripts/cuda-check.sh --no-link > "$cuda_log" 2>&1 &
     cuda_pid=$!
 fi
-# Pauses (STOP) or resumes (CONT) the CUDA check, if it still runs.
-cuda_signal() {
-    if [ -n "${cuda_pid:-}" ]; then kill "-$1" -- "-$cuda_pid" 2>/dev/null || true; fi
-}
 
 # Two groups of tests wait on one shared peer each and run one test at a time: the mpirun tests
 # (one 2-rank job at a time) and the franka-sim tests (one server on fixed ports). Inside the
@@ -233,13 +226,10 @@ run_tests() {
         cat "$log"
     fi
     rm -f "$log"
-    # The franka-sim group on an otherwise idle machine: the CUDA check is paused meanwhile. (Its
-    # lost-robot test failed beside it once; the cause was a race in the test, since fixed, so
-    # the pause is a precaution that costs the check this group's idle time: docs/ci-timings.md.)
+    # The franka-sim group after the other tests, beside the idle-class CUDA check only (its arm
+    # runs in real time; the check takes only the CPU the executor's loop leaves).
     echo "---- the franka-sim group (infer: fr3_sim::) ----"
-    cuda_signal STOP
     run_bins integration:infer fr3_sim:: --test-threads 1 || rc=$?
-    cuda_signal CONT
     return $rc
 }
 GRASPMOLMO_ONEDNN=0 step test run_tests
