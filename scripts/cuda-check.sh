@@ -21,9 +21,10 @@ export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-${CARGO_TARGET_DIR:-$venv/tar
 # candle-kernels' build script (cudaforge) runs nvcc on half the cores by default: one on a
 # 2-core machine, 532 s for its kernels there; all cores halve that.
 export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"
-# The libraries and binaries: the tests, examples and dev-dependencies hold no GPU code (they
-# run on the CPU; `--all-targets` would check every library a second time in test mode).
-cargo check --locked --workspace --lib --bins \
+# The libraries, binaries and examples: the tests and dev-dependencies hold no GPU code (they
+# run on the CPU; `--all-targets` would check every library a second time in test mode). The
+# examples are here because scripts/test.sh does not build them.
+cargo check --locked --workspace --lib --bins --examples \
     --features graspmolmo-model/cuda,graspmolmo-train/nccl
 if [ "${1:-}" = "--no-link" ]; then
     echo "cuda-check: ok (cuda and nccl compiled; not linked)"

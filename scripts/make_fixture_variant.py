@@ -18,7 +18,15 @@ fixture-driven tests can be run on a set whose counts, names, sizes and failure 
     ff_out), so it adds exactly 0 to the residual stream in every format (f32, bf16, q8, q4: a
     zero block quantizes to zero) and every stored answer of the reference holds unchanged.
 
-Everything else is copied as it is. Only the standard library is used.
+  * molmo-tiny (with NumPy; copied unchanged without it): a new tiny random Molmo with another
+    seed and other sizes (d 32, 3 layers, 4 query heads over 1 kv head, intermediate 96; a ViT
+    48 wide with 6 heads and 9 layers, the fewest vit_layers [-2, -9] allow), its expected
+    outputs computed by scripts/tiny_molmo.py, a standalone NumPy Molmo that reproduces every
+    stored output of the public molmo-tiny (`tiny_molmo.py check`). molmo-train/ stays the
+    reference's training step on the public weights, so the train parity tests do not hold on
+    the variant (they are not run on it).
+
+Everything else is copied as it is. Only the standard library is used, and NumPy for molmo-tiny.
 
   python3 scripts/make_fixture_variant.py OUT [--from SRC]   # SRC: $GRASPMOLMO_FIXTURES or tests/fixtures
 """
@@ -293,6 +301,40 @@ def add_identity_layer(model_dir):
     return n + 1
 
 
+# --------------------------------------------------------------------------------------------
+# molmo-tiny: other seed, other sizes (NumPy)
+# --------------------------------------------------------------------------------------------
+
+TINY_SEED = 20261224
+TINY_SIZES = {
+    "hidden_size": 32,
+    "num_hidden_layers": 3,
+    "num_attention_heads": 4,
+    "num_key_value_heads": 1,
+    "intermediate_size": 96,
+    "image_emb_dim": 48,
+    "image_num_heads": 6,
+    "image_head_dim": 8,
+    "image_num_layers": 9,
+    "image_mlp_dim": 96,
+}
+
+
+def new_tiny_molmo(fixtures):
+    """Replaces fixtures/molmo-tiny with a model of TINY_SEED and TINY_SIZES and its outputs."""
+    try:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import tiny_molmo
+    except ImportError as e:
+        print(f"make_fixture_variant: SKIPPED the new molmo-tiny ({e}; it needs NumPy): copied unchanged")
+        return "copied unchanged (no NumPy)"
+    fresh = os.path.join(fixtures, "molmo-tiny.new")
+    c, _ = tiny_molmo.make(fresh, fixtures, TINY_SEED, TINY_SIZES)
+    shutil.rmtree(os.path.join(fixtures, "molmo-tiny"))
+    os.replace(fresh, os.path.join(fixtures, "molmo-tiny"))
+    return f"seed {TINY_SEED}, d {c.d}, {c.layers} layers, {c.heads}/{c.kv_heads} heads, ViT {c.v_dim} x {c.v_layers}"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out", help="folder to write (must not exist)")
@@ -309,10 +351,11 @@ def main():
     bad, miss = prism_variant(tmp)
     added = parse_variant(tmp)
     layers = add_identity_layer(os.path.join(tmp, "molmo-tiny-pointer"))
+    tiny = new_tiny_molmo(tmp)
     os.replace(tmp, args.out)
     print(
         f"make_fixture_variant: {args.out}: corrupt scene {bad}, missing obs in test row {miss}, "
-        f"{added} non-finite parse cases, molmo-tiny-pointer with {layers} layers"
+        f"{added} non-finite parse cases, molmo-tiny-pointer with {layers} layers, molmo-tiny: {tiny}"
     )
 
 

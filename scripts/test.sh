@@ -24,8 +24,9 @@
 #   test        every unit and integration test executable of that build, run as `cargo test`
 #               runs them, with GRASPMOLMO_ONEDNN=0 (candle's kernels, the default build's path)
 #   onednn      the unit tests and the Molmo parity/format tests again with oneDNN on
-#   variant     the fixture-driven tests again on a second fixture set derived from the first
-#               with other edge cases (scripts/make_fixture_variant.py; docs/testing.md)
+#   variant-set the second fixture set (scripts/make_fixture_variant.py, with a new tiny Molmo
+#               whose outputs scripts/tiny_molmo.py computes after reproducing the public set's)
+#   variant     the fixture-driven tests again on that set (docs/testing.md)
 #   cuda-check  (--cuda-check) scripts/cuda-check.sh --no-link, started after the build and run
 #               beside the tests at the idle scheduling class; this step is its remaining wait
 # Environment: GRASPMOLMO_FR3_SOAK (executes in the FR3 soak test; default 20) and the variables
@@ -132,8 +133,10 @@ fi
 # `cargo test` would: each in its package's folder), so no step after the build waits on cargo's
 # lock of the target folder, which the CUDA check holds while it runs beside them.
 build_tests() {
+    # The test targets only (`--lib --bins --tests`): the examples, which no test runs, are
+    # compile-checked by the CUDA check instead (check mode, far cheaper than building them).
     cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --no-run \
-        --message-format=json-render-diagnostics > "$bins_json"
+        --lib --bins --tests --message-format=json-render-diagnostics > "$bins_json"
     # Doc tests are compiled by rustdoc when they run: here, before the target folder is shared.
     cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --doc
 }
@@ -242,11 +245,20 @@ if [ "$onednn" = 1 ]; then
 fi
 
 # The fixture-driven tests on a second fixture set of the same layout (other failure reasons, a
-# corrupt scene, non-finite expected values, another layer count): nothing rebuilds.
+# corrupt scene, non-finite expected values, another layer count, and a tiny Molmo with another
+# seed and other sizes whose expected outputs come from scripts/tiny_molmo.py, checked first
+# against the public set's): nothing rebuilds. NumPy comes with the peers' venv.
+variant_set() {
+    local py="${GRASPMOLMO_CHECK_PYTHON:-python3}"
+    OPENBLAS_NUM_THREADS=1 "$py" scripts/tiny_molmo.py check \
+        || { "$py" -c 'import numpy' 2>/dev/null && return 1; echo "SKIPPED: tiny_molmo check (no NumPy)"; }
+    OPENBLAS_NUM_THREADS=1 "$py" scripts/make_fixture_variant.py "$1"
+}
 variant="$(mktemp -d)"
-python3 scripts/make_fixture_variant.py "$variant/fixtures"
+step variant-set variant_set "$variant/fixtures"
 GRASPMOLMO_ONEDNN=0 GRASPMOLMO_FIXTURES="$variant/fixtures" step variant run_bins integration \
-    datasets:: point_cases:: grasp_match_cases:: eval:: predict:: cli:: molmo_errors::
+    datasets:: point_cases:: grasp_match_cases:: eval:: predict:: cli:: molmo_errors:: \
+    molmo_parity:: molmo_formats:: run::one_batch_overfits
 rm -rf "$variant"
 
 # The GPU features compile (no GPU here): the check started after the build, waited for here.

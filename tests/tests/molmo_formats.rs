@@ -1,24 +1,34 @@
-//! The tiny random Molmo (`molmo-tiny/`) held in bf16 or f16 and with a q8/q4 decoder, against the
-//! reference's f32 outputs: logits at the stored positions within the documented tolerance
-//! (a fraction of the largest logit), the teacher-forced argmax wherever the reference's top-2
-//! margin is wider than twice that, the same over the reference's greedy tokens (teacher forced,
-//! with the margins of our f32 model, which matches the reference within 1e-4), and for bf16/f16
-//! on candle's kernels the reference's greedy tokens exactly.
+//! The tiny random Molmo (`molmo-tiny/`) held in bf16 or f16 and with a q8/q4 decoder, against
+//! the reference: logits at the stored positions within the format's error bound (a fraction of
+//! the largest logit), the teacher-forced argmax wherever the reference's top-2 margin is wider
+//! than twice that, the same over the reference's greedy tokens (teacher forced), and free-running
+//! greedy decoding up to the reference's first step that is not that clear.
 //!
-//! Tolerances come from the format's error bound, not from one fixture set: bf16 and f16 round
-//! activations at about six places per decoder layer and three outside the layers (n = 6L + 3),
-//! each off by up to the unit roundoff u (2^-8 for bf16, 2^-11 for f16) of the value, uniformly;
-//! the errors add like a random walk with a standard deviation of `sqrt(n / 3) * u` relative to
-//! the largest logit, and we allow two of them (bf16 on the 2-layer public fixture: 1.75%,
-//! measured 0.7%; on another random 2-layer model 1.006%).
-//! q8 2% (measured 1.0%) and q4 10% (5.4%): the fixture is 24 wide, so q8/q4 quantize only its
-//! 64-wide `ff_out` matrices (rows must be a multiple of 32) and keep the rest in f32, whatever
-//! the layer count. A random model's logits have near-ties everywhere: a format may take another
-//! token where the reference's top-2 margin is below its error, so tokens are compared only where
-//! the margin is wider than twice the tolerance, and a freely generated sequence only up to the
-//! reference's first step that is not that clear (after it, the two sequences may part). oneDNN's
-//! AMX products (feature `onednn`) sum in another order, which flips such near-ties too (the
-//! trained pointer fixture's answer is checked in every format in `infer/tests/predict.rs`).
+//! Float formats are checked against the reference's stored f32 outputs. Tolerances come from the
+//! format's error bound, not from one fixture set: bf16 and f16 round activations at about six
+//! places per decoder layer and three outside the layers (n = 6L + 3), each off by up to the unit
+//! roundoff u (2^-8 for bf16, 2^-11 for f16) of the value, uniformly; the errors add like a random
+//! walk with a standard deviation of `sqrt(n / 3) * u` relative to the largest logit, and we allow
+//! two of them (bf16 on the 2-layer public fixture: 1.75%, measured 0.7%; on another random
+//! 2-layer model 1.006%).
+//!
+//! A quantized format's error has two parts. Its weights are the GGUF blocks' values, a property
+//! of the format and the weights that no tolerance should guess (on the public fixture only the
+//! 64-wide `ff_out` matrices are quantizable, on a 32-wide model every projection and the head):
+//! so the reference for q8/q4 is the f32 model on exactly those weights (every block-quantized
+//! matrix dequantized into a copy of the checkpoint; our f32 forward matches the reference's
+//! within 1e-4, `molmo_parity.rs`), computed here. What is left is the kernels' own rounding: the
+//! activations go through 8-bit blocks (Q8_0/Q8_K, the vec-dot types of candle's CPU kernels),
+//! each value within half a step, 1/254 of its block's largest magnitude, about 2^-7 of the
+//! product for each quantized matrix on the way; n_q of them add like a random walk, and we allow
+//! two of that: `2 sqrt(n_q) 2^-7`.
+//!
+//! A random model's logits have near-ties everywhere: a format may take another token where the
+//! reference's top-2 margin is below its error, so tokens are compared only where the margin is
+//! wider than twice the tolerance, and a freely generated sequence only up to the reference's first
+//! step that is not that clear (after it, the two sequences may part). oneDNN's AMX products
+//! (feature `onednn`) sum in another order, which flips such near-ties too (the trained pointer
+//! fixture's answer is checked in every format in `infer/tests/predict.rs`).
 
 use std::collections::HashMap;
 
@@ -35,21 +45,115 @@ fn roundings(layers: usize) -> f32 {
     (6 * layers + 3) as f32
 }
 
-/// The formats under test and their logit tolerance (fraction of the largest |logit|) for the
+/// The float formats and their logit tolerance (fraction of the largest |logit|) for the
 /// fixture model's layer count (module doc).
-fn formats() -> [(WeightFormat, f32); 4] {
+fn float_formats() -> [(WeightFormat, f32); 2] {
     let cfg = graspmolmo_model::Config::from_file(fixture("molmo-tiny/config.json")).unwrap();
     let sd = (roundings(cfg.num_hidden_layers) / 3.0).sqrt();
-    let q = |q| WeightFormat {
-        dtype: DType::F32,
-        quantization: Some(q),
-    };
     [
         (DType::BF16.into(), 2.0 * sd * 2f32.powi(-8)),
         (DType::F16.into(), 2.0 * sd * 2f32.powi(-11)),
-        (q(Quantization::Q8), 0.02),
-        (q(Quantization::Q4), 0.10),
     ]
+}
+
+/// The quantized formats (dense tensors in f32).
+fn quantized_formats() -> [WeightFormat; 2] {
+    [Quantization::Q8, Quantization::Q4].map(|q| WeightFormat {
+        dtype: DType::F32,
+        quantization: Some(q),
+    })
+}
+
+/// The logit tolerance of a quantized model against the f32 model on its weights: its
+/// activations rounded to 8-bit blocks before each of its block-quantized products (module doc).
+fn kernel_tolerance(model: &Molmo) -> f32 {
+    let n_q = model.quantized_tensors().len();
+    assert!(
+        n_q > 0,
+        "{}: no block-quantized matrix",
+        model.weight_format().name()
+    );
+    2.0 * (n_q as f32).sqrt() * 2f32.powi(-7)
+}
+
+/// The f32 model on `model`'s quantized weights: the fixture's checkpoint with every
+/// block-quantized matrix replaced by its dequantized values (all tensors in f32, so nothing is
+/// rounded again), written into `dir` beside the fixture's other files and loaded dense.
+fn dequantized(model: &Molmo, dir: &std::path::Path) -> Molmo {
+    graspmolmo_tests::copy_dir(&fixture("molmo-tiny"), dir);
+    let path = dir.join("model.safetensors");
+    let mut tensors: HashMap<String, Tensor> = candle_core::safetensors::load(&path, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, t)| (k, t.to_dtype(DType::F32).unwrap()))
+        .collect();
+    for (name, q) in model.quantized_tensors() {
+        let t = q.dequantize(&Device::Cpu).unwrap();
+        let old = tensors
+            .insert(name.clone(), t)
+            .unwrap_or_else(|| panic!("no tensor {name}"));
+        assert_eq!(old.dims(), tensors[&name].dims(), "{name}");
+    }
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    Molmo::from_dir(dir, DType::F32, &Device::Cpu).unwrap()
+}
+
+/// What the checks read from a reference, computed by `reference` (an f32 model) for a prompt in
+/// the layout of the stored outputs: logits at the stored positions, the top-10 at every
+/// position, the greedy tokens.
+fn computed_refs(
+    reference: &Molmo,
+    ids: &[u32],
+    image: Option<&EncodedImage>,
+    stored: &HashMap<String, Tensor>,
+) -> (HashMap<String, Tensor>, Vec<u32>) {
+    let mut x = reference.embed(&[ids.to_vec()]).unwrap();
+    if let Some(image) = image {
+        x = reference.inject(&x, image).unwrap();
+    }
+    let (hidden, _) = reference
+        .decode_hidden(x, &mut reference.new_cache(), false)
+        .unwrap();
+    let logits = reference.logits(&hidden).unwrap().squeeze(0).unwrap();
+    let positions = stored["logits_positions"].clone();
+    let at = logits
+        .index_select(&positions.to_dtype(DType::U32).unwrap(), 0)
+        .unwrap();
+    let (mut values, mut top) = (Vec::new(), Vec::new());
+    for row in logits.to_vec2::<f32>().unwrap() {
+        // The ten largest, largest first (lowest id first among equals), in one pass.
+        let mut best: Vec<(f32, usize)> = Vec::with_capacity(11);
+        for (i, &v) in row.iter().enumerate() {
+            if best.len() < 10 || v > best[best.len() - 1].0 {
+                let at = best.partition_point(|&(b, _)| b >= v);
+                best.insert(at, (v, i));
+                best.truncate(10);
+            }
+        }
+        values.extend(best.iter().map(|b| b.0));
+        top.extend(best.iter().map(|b| b.1 as i64));
+    }
+    let n = ids.len();
+    let refs = HashMap::from([
+        ("logits_positions".to_string(), positions),
+        ("logits_at_positions".to_string(), at),
+        (
+            "logits_top10_values".to_string(),
+            Tensor::from_vec(values, (n, 10), &Device::Cpu).unwrap(),
+        ),
+        (
+            "logits_top10_ids".to_string(),
+            Tensor::from_vec(top, (n, 10), &Device::Cpu).unwrap(),
+        ),
+    ]);
+    let want = u32s(&stored["greedy_new_tokens"]).len();
+    let cfg = GenerationConfig {
+        max_new_tokens: want,
+        stop_tokens: vec![],
+        ..Default::default()
+    };
+    let tokens = reference.generate(ids, image, &cfg).unwrap().tokens;
+    (refs, tokens)
 }
 
 fn check_logits(
@@ -77,6 +181,10 @@ fn check_logits(
         assert!(
             worst <= tol * scale,
             "{what}: logits at {p} differ by up to {worst} (largest logit {scale}, tolerance {tol})"
+        );
+        eprintln!(
+            "{what}: logits at {p} within {:.2e} of the largest",
+            worst / scale
         );
     }
 }
@@ -114,18 +222,18 @@ fn check_clear_argmax(
     checked
 }
 
-/// Teacher forced over the prompt and the reference's greedy tokens `want`: wherever our f32
-/// model's top-1 logit leads its runner-up by more than twice the tolerance, `model`'s argmax
-/// is the reference's next token. Returns, per generated position, whether it was that clear.
+/// Teacher forced over the prompt and the reference's greedy tokens `want`: wherever the f32
+/// model `f32_model` (ours on the reference's weights, or on the quantized ones) leads its
+/// runner-up by more than twice the tolerance, `model`'s argmax is the reference's next token. Returns, per generated position, whether it was that clear.
 fn check_generated_argmax(
     model: &Molmo,
+    f32_model: &Molmo,
     ids: &[u32],
     image: Option<&graspmolmo_model::ImageInputs>,
     want: &[u32],
     tol: f32,
     what: &str,
 ) -> Vec<bool> {
-    let f32_model = Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).unwrap();
     let full: Vec<u32> = ids.iter().chain(&want[..want.len() - 1]).copied().collect();
     let rows = |m: &Molmo| -> Vec<Vec<f32>> {
         let mut x = m.embed(std::slice::from_ref(&full)).unwrap();
@@ -142,7 +250,7 @@ fn check_generated_argmax(
             .to_vec2::<f32>()
             .unwrap()
     };
-    let (reference, ours) = (rows(&f32_model), rows(model));
+    let (reference, ours) = (rows(f32_model), rows(model));
     let mut clear = Vec::with_capacity(want.len());
     for (j, (r, o)) in reference.iter().zip(&ours).enumerate() {
         let mut sorted = r.clone();
@@ -187,57 +295,85 @@ fn check_greedy_prefix(
     n
 }
 
+/// One prompt through one format against one reference: `refs`/`want` (stored or computed) and
+/// the f32 model that stands for it in the teacher-forced checks.
+#[allow(clippy::too_many_arguments)]
+fn check_format(
+    model: &Molmo,
+    f32_model: &Molmo,
+    ids: &[u32],
+    image: Option<(&graspmolmo_model::ImageInputs, &EncodedImage)>,
+    refs: &HashMap<String, Tensor>,
+    want: &[u32],
+    tol: f32,
+    what: &str,
+) {
+    let mut x = model.embed(std::slice::from_ref(&ids.to_vec())).unwrap();
+    if let Some((_, encoded)) = image {
+        x = model.inject(&x, encoded).unwrap();
+    }
+    let (hidden, _) = model
+        .decode_hidden(x, &mut model.new_cache(), false)
+        .unwrap();
+    check_logits(model, &hidden, refs, tol, what);
+    let clear = check_clear_argmax(model, &hidden, refs, tol, what);
+    assert!(clear > 0, "{what}: no position with a clear margin");
+    let clear = check_generated_argmax(model, f32_model, ids, image.map(|i| i.0), want, tol, what);
+    let n = check_greedy_prefix(model, ids, image.map(|i| i.1), want, &clear, what);
+    eprintln!(
+        "{what}: {} of {} generated tokens with a clear margin, greedy equal for the first {n} \
+         (tolerance {tol})",
+        clear.iter().filter(|c| **c).count(),
+        want.len()
+    );
+}
+
+/// Every format on one prompt (`image`: the processor's inputs): the float formats against the
+/// stored reference outputs `stored`, the quantized ones against the f32 model on their weights.
+fn check_formats(
+    ids: &[u32],
+    image: Option<&graspmolmo_model::ImageInputs>,
+    stored: &HashMap<String, Tensor>,
+    prompt: &str,
+) {
+    let want = u32s(&stored["greedy_new_tokens"]);
+    let f32_model = Molmo::from_dir(fixture("molmo-tiny"), DType::F32, &Device::Cpu).unwrap();
+    let encode = |m: &Molmo| image.map(|i| (i, m.encode_image(i).unwrap()));
+    for (format, tol) in float_formats() {
+        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
+        assert_eq!(model.weight_format(), format);
+        let enc = encode(&model);
+        let what = format!("{prompt}, {}", format.name());
+        let image = enc.as_ref().map(|(i, e)| (*i, e));
+        check_format(&model, &f32_model, ids, image, stored, &want, tol, &what);
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    for format in quantized_formats() {
+        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
+        assert_eq!(model.weight_format(), format);
+        let reference = dequantized(&model, &tmp.path().join(format.name()));
+        let ref_enc = encode(&reference);
+        let (refs, tokens) = computed_refs(&reference, ids, ref_enc.as_ref().map(|e| &e.1), stored);
+        let enc = encode(&model);
+        let what = format!("{prompt}, {} (against f32 on its weights)", format.name());
+        let image = enc.as_ref().map(|(i, e)| (*i, e));
+        let tol = kernel_tolerance(&model);
+        check_format(&model, &reference, ids, image, &refs, &tokens, tol, &what);
+    }
+}
+
 #[test]
 fn text_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
     // The reference's prompt ids (equal to outputs.json's, see molmo_parity.rs).
     let refs = load("molmo-tiny/text_prompt_outputs.safetensors");
     let ids = u32s(&refs["input_ids"]);
-    let want = u32s(&refs["greedy_new_tokens"]);
-    for (format, tol) in formats() {
-        let what = format!("text prompt, {}", format.name());
-        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
-        assert_eq!(model.weight_format(), format);
-        let x = model.embed(std::slice::from_ref(&ids)).unwrap();
-        let (hidden, _) = model
-            .decode_hidden(x, &mut model.new_cache(), false)
-            .unwrap();
-        check_logits(&model, &hidden, &refs, tol, &what);
-        let _clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
-        let clear = check_generated_argmax(&model, &ids, None, &want, tol, &what);
-        let n = check_greedy_prefix(&model, &ids, None, &want, &clear, &what);
-        eprintln!(
-            "{what}: greedy tokens equal for the first {n} of {} (tolerance {tol})",
-            want.len()
-        );
-    }
+    check_formats(&ids, None, &refs, "text prompt");
 }
 
 #[test]
 fn image_prompt_in_bf16_f16_q8_q4_matches_the_reference() {
     let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
-    let want = u32s(&refs["greedy_new_tokens"]);
-    for (format, tol) in formats() {
-        let what = format!("image prompt, {}", format.name());
-        let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
-        let encoded = model.encode_image(&image).unwrap();
-        let x = model
-            .inject(&model.embed(std::slice::from_ref(&ids)).unwrap(), &encoded)
-            .unwrap();
-        let (hidden, _) = model
-            .decode_hidden(x, &mut model.new_cache(), false)
-            .unwrap();
-        check_logits(&model, &hidden, &refs, tol, &what);
-        let clear = check_clear_argmax(&model, &hidden, &refs, tol, &what);
-        assert!(clear > 0, "{what}: no position with a clear margin");
-        let clear = check_generated_argmax(&model, &ids, Some(&image), &want, tol, &what);
-        let n = check_greedy_prefix(&model, &ids, Some(&encoded), &want, &clear, &what);
-        eprintln!(
-            "{what}: {} of {} generated tokens with a clear margin, greedy equal for the first {n} \
-             (tolerance {tol})",
-            clear.iter().filter(|c| **c).count(),
-            want.len()
-        );
-    }
+    check_formats(&ids, Some(&image), &refs, "image prompt");
 }
 
 /// `quantize` (one tensor at a time into a GGUF file) writes exactly the blocks that quantizing
