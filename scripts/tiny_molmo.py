@@ -224,16 +224,18 @@ class Molmo:
         }
 
     # -- language model --
-    def rope(self, L):
+    def rope(self, start, L):
         hd = self.c.d // self.c.heads
         # The reference's table arithmetic is float32 (inv_freq, positions x inv_freq).
         inv = (1.0 / (np.float32(self.c.theta) ** (np.arange(0, hd, 2, dtype=np.float32) / np.float32(hd)))).astype(np.float32)
-        f = np.arange(L, dtype=np.float32)[:, None] * inv[None]
+        f = np.arange(start, start + L, dtype=np.float32)[:, None] * inv[None]
         emb = np.concatenate([f, f], -1).astype(np.float64)
         return np.cos(emb), np.sin(emb)
 
-    def hidden(self, ids, image_features=None, image_input_idx=None):
-        """ids [L] -> (the list of every block's input plus the output after ln_f, [L, d] each)."""
+    def hidden(self, ids, image_features=None, image_input_idx=None, cache=None):
+        """ids [L] (after the positions `cache` holds, if any) -> the list of every block's input
+        plus the output after ln_f, [L, d] each. `cache` (a list, filled on the first call) keeps
+        each layer's keys and values, so that a greedy step computes its one new position."""
         c, P = self.c, "model.transformer."
         table = np.concatenate([self.p(P + "wte.embedding"), self.p(P + "wte.new_embedding")], 0)
         x = table[np.where(ids == -1, 0, ids)]
@@ -242,9 +244,12 @@ class Molmo:
             idx = image_input_idx.reshape(-1)
             keep = idx >= 0
             x[idx[keep]] += feats[keep]
+        cache = [] if cache is None else cache
+        start = cache[0][0].shape[1] if cache else 0
         L, hd = len(ids), c.d // c.heads
-        cos, sin = self.rope(L)
-        causal = np.triu(np.full((L, L), -np.inf), 1)
+        cos, sin = self.rope(start, L)
+        # Query i (position start + i) sees keys 0 ..= start + i.
+        causal = np.triu(np.full((L, start + L), -np.inf), start + 1)
         group = c.heads // c.kv_heads
         out = []
         for i in range(c.layers):
@@ -262,10 +267,17 @@ class Molmo:
                 return t * cos[:, None] + r * sin[:, None]
 
             q, k = rot(q), rot(k)
-            k = np.repeat(k, group, axis=1)  # repeat_interleave: query head h uses kv head h // group
-            v = np.repeat(v, group, axis=1)
-            q, k, v = (t.transpose(1, 0, 2) for t in (q, k, v))
-            a = softmax(q @ k.transpose(0, 2, 1) / math.sqrt(hd) + causal) @ v
+            # [kv_heads, positions, hd], before the GQA repeat
+            k, v = k.transpose(1, 0, 2), v.transpose(1, 0, 2)
+            if len(cache) > i:
+                k = np.concatenate([cache[i][0], k], 1)
+                v = np.concatenate([cache[i][1], v], 1)
+                cache[i] = (k, v)
+            else:
+                cache.append((k, v))
+            k = np.repeat(k, group, axis=0)  # repeat_interleave: query head h uses kv head h // group
+            v = np.repeat(v, group, axis=0)
+            a = softmax(q.transpose(1, 0, 2) @ k.transpose(0, 2, 1) / math.sqrt(hd) + causal) @ v
             x = x + linear(a.transpose(1, 0, 2).reshape(L, c.d), self.p(B + "attn_out.weight"))
             h = rms_norm(x, self.p(B + "ff_norm.weight"), c.eps)
             u = linear(h, self.p(B + "ff_proj.weight"))
@@ -278,9 +290,15 @@ class Molmo:
         return h @ self.p("model.transformer.ff_out.weight").T
 
 
+def top_ids(row, k):
+    """The ids of the k largest values of `row`, largest first, the lowest id first among equals."""
+    part = np.argpartition(-row, k)[:k]
+    return part[np.lexsort((part, -row[part]))]
+
+
 def prompt_outputs(model, ids, image=None, positions=None):
     """The stored outputs of one prompt: hidden states, logits at positions, top-10 and logsumexp
-    everywhere, greedy tokens and margins (20 no-cache full forwards, images included)."""
+    everywhere, greedy tokens and margins."""
     out = {"input_ids": ("I64", ids)}
     feats = idx = None
     if image is not None:
@@ -293,7 +311,8 @@ def prompt_outputs(model, ids, image=None, positions=None):
         out["pooled_features"] = ("F32", f["pooled"])
         out["image_features"] = ("F32", f["features"])
         feats, idx = f["features"], image["image_input_idx"]
-    hs = model.hidden(ids, feats, idx)
+    cache = []
+    hs = model.hidden(ids, feats, idx, cache)
     out["hidden_states"] = ("F32", np.stack(hs))
     last = hs[-1]
     L = len(ids)
@@ -303,21 +322,21 @@ def prompt_outputs(model, ids, image=None, positions=None):
     top_v, top_i, lse = [], [], []
     for s in range(0, L, 64):
         lg = model.logits(last[s : s + 64])
-        i = np.argsort(-lg, axis=1, kind="stable")[:, :10]
-        top_i.append(i)
-        top_v.append(np.take_along_axis(lg, i, 1))
+        top_i.append(np.stack([top_ids(row, 10) for row in lg]))
+        top_v.append(np.take_along_axis(lg, top_i[-1], 1))
         mx = lg.max(1, keepdims=True)
         lse.append((mx + np.log(np.exp(lg - mx).sum(1, keepdims=True)))[:, 0])
     out["logits_top10_values"] = ("F32", np.concatenate(top_v))
     out["logits_top10_ids"] = ("I64", np.concatenate(top_i))
     out["logits_logsumexp"] = ("F32", np.concatenate(lse))
-    seq, toks, margins = list(ids), [], []
+    # Greedy with the keys and values of the prompt kept (the reference's tokens are the same
+    # with the cache and with full no-cache forwards, fixture README).
+    toks, margins, lg = [], [], model.logits(last[-1])
     for _ in range(GREEDY_STEPS):
-        lg = model.logits(model.hidden(np.array(seq, dtype=np.int64), feats, idx)[-1][-1])
-        top2 = np.argsort(-lg, kind="stable")[:2]
+        top2 = top_ids(lg, 2)
         toks.append(int(top2[0]))
         margins.append(float(lg[top2[0]] - lg[top2[1]]))
-        seq.append(int(top2[0]))
+        lg = model.logits(model.hidden(np.array([top2[0]], dtype=np.int64), cache=cache)[-1][-1])
     out["greedy_new_tokens"] = ("I64", np.array(toks, dtype=np.int64))
     out["greedy_margins"] = ("F32", np.array(margins))
     return out
