@@ -22,9 +22,9 @@ fixture-driven tests can be run on a set whose counts, names, sizes and failure 
     seed and other sizes (d 32, 3 layers, 4 query heads over 1 kv head, intermediate 96; a ViT
     48 wide with 6 heads and 9 layers, the fewest vit_layers [-2, -9] allow), its expected
     outputs computed by scripts/tiny_molmo.py, a standalone NumPy Molmo that reproduces every
-    stored output of the public molmo-tiny (`tiny_molmo.py check`). molmo-train/ stays the
-    reference's training step on the public weights, so the train parity tests do not hold on
-    the variant (they are not run on it).
+    stored output of the public molmo-tiny (`tiny_molmo.py check`). molmo-train/'s gradients
+    and AdamW step (the reference's autograd on the public weights) are left out, so the two
+    train parity tests that compare with them skip on the variant.
 
 Everything else is copied as it is. Only the standard library is used, and NumPy for molmo-tiny.
 
@@ -332,6 +332,12 @@ def new_tiny_molmo(fixtures):
     c, _ = tiny_molmo.make(fresh, fixtures, TINY_SEED, TINY_SIZES)
     shutil.rmtree(os.path.join(fixtures, "molmo-tiny"))
     os.replace(fresh, os.path.join(fixtures, "molmo-tiny"))
+    # The reference's gradients and AdamW step belong to the old weights (the tests that compare
+    # with them skip without them).
+    for name in ("grads.safetensors", "adamw_step.safetensors"):
+        path = os.path.join(fixtures, "molmo-train", name)
+        if os.path.exists(path):
+            os.remove(path)
     return f"seed {TINY_SEED}, d {c.d}, {c.layers} layers, {c.heads}/{c.kv_heads} heads, ViT {c.v_dim} x {c.v_layers}"
 
 

@@ -126,8 +126,33 @@ fn our_tokenization_and_collation_equal_the_stored_batch() {
     }
 }
 
+/// Whether this fixture set holds the reference's training step on its `molmo-tiny` weights
+/// (`molmo-train/grads.safetensors` and `adamw_step.safetensors`). The public set does; a set
+/// with other random weights cannot without the reference's autograd, and leaves them out
+/// (`scripts/make_fixture_variant.py`), so the two tests that compare with them skip there. The
+/// built-in set must have them.
+fn has_reference_step() -> bool {
+    let grads = fixture("molmo-train/grads.safetensors");
+    if grads.exists() {
+        return true;
+    }
+    assert!(
+        std::env::var_os("GRASPMOLMO_FIXTURES").is_some(),
+        "{}: missing from the built-in fixture set",
+        grads.display()
+    );
+    eprintln!(
+        "SKIPPED: {} is not in this fixture set (the reference's training step on its weights)",
+        grads.display()
+    );
+    false
+}
+
 #[test]
 fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
+    if !has_reference_step() {
+        return;
+    }
     let meta = read_json("molmo-train/batch.json");
     let loss_ref = read_json("molmo-train/loss.json");
     let adamw = read_json("molmo-train/adamw.json");
@@ -290,6 +315,9 @@ fn loss_gradients_norms_and_the_adamw_step_match_the_reference() {
 /// gradients arrive in f32 on the master `Var`s and stay close to the reference's f32 ones.
 #[test]
 fn bf16_compute_gives_f32_gradients_close_to_the_reference() {
+    if !has_reference_step() {
+        return;
+    }
     let meta = read_json("molmo-train/batch.json");
     let loss_ref = read_json("molmo-train/loss.json");
     let device = test_device();
