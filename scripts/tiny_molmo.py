@@ -4,9 +4,9 @@
 The fixture README (tests/fixtures/README.md, "molmo-tiny") describes the tiny model in words and
 says that a standalone re-implementation written from that description reproduced every tensor
 of the reference (Hugging Face `MolmoForCausalLM`, float32) within 1e-6 of its max-abs. This is
-such a re-implementation, written from that description (not from our Rust
-code), so that a second `molmo-tiny` with other random weights and other sizes can have expected
-values that do not come from the code under test:
+such a re-implementation, written from that description (not from our Rust code), so that a
+second `molmo-tiny` with other random weights and other sizes can have expected values that do
+not come from the code under test:
 
   check [FIXTURES]     recomputes every stored output of FIXTURES/molmo-tiny (hidden states, ViT
                        features, pooled and projected image features, logits, top-10, logsumexp,
