@@ -27,13 +27,12 @@ import json
 import math
 import os
 import shutil
-import struct
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from make_fixture_variant import write_safetensors  # noqa: E402  (the standard-library writer)
+from make_fixture_variant import read_safetensors, write_safetensors  # noqa: E402  (standard library)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GREEDY_STEPS = 20
@@ -56,23 +55,18 @@ DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32
 
 
 def load(path):
-    """Every tensor of a safetensors file as a NumPy array (bfloat16 widened to float32, exact)."""
-    with open(path, "rb") as f:
-        n = struct.unpack("<Q", f.read(8))[0]
-        header = json.loads(f.read(n))
-        data = f.read()
-    header.pop("__metadata__", None)
+    """Every tensor of a safetensors file as a NumPy array (bfloat16 widened to float32, exact),
+    read with make_fixture_variant's reader."""
+    _, tensors = read_safetensors(path)
     out = {}
-    for name, t in header.items():
-        a, b = t["data_offsets"]
-        if t["dtype"] == "BF16":
-            bits = np.frombuffer(data[a:b], dtype="<u2").astype(np.uint32) << 16
-            arr = bits.view(np.float32)
-        elif t["dtype"] in DTYPES:
-            arr = np.frombuffer(data[a:b], dtype=np.dtype(DTYPES[t["dtype"]]).newbyteorder("<"))
+    for name, (dtype, shape, raw) in tensors.items():
+        if dtype == "BF16":
+            arr = (np.frombuffer(raw, dtype="<u2").astype(np.uint32) << 16).view(np.float32)
+        elif dtype in DTYPES:
+            arr = np.frombuffer(raw, dtype=np.dtype(DTYPES[dtype]).newbyteorder("<"))
         else:
-            fail(f"{path}: tensor {name}: dtype {t['dtype']} not handled")
-        out[name] = arr.reshape(t["shape"])
+            fail(f"{path}: tensor {name}: dtype {dtype} not handled")
+        out[name] = arr.reshape(shape)
     return out
 
 

@@ -224,7 +224,8 @@ fn check_clear_argmax(
 
 /// Teacher forced over the prompt and the reference's greedy tokens `want`: wherever the f32
 /// model `f32_model` (ours on the reference's weights, or on the quantized ones) leads its
-/// runner-up by more than twice the tolerance, `model`'s argmax is the reference's next token. Returns, per generated position, whether it was that clear.
+/// runner-up by more than twice the tolerance, `model`'s argmax is the reference's next token.
+/// Returns, per generated position, whether it was that clear.
 fn check_generated_argmax(
     model: &Molmo,
     f32_model: &Molmo,

@@ -137,7 +137,8 @@ fn has_reference_step() -> bool {
         return true;
     }
     assert!(
-        std::env::var_os("GRASPMOLMO_FIXTURES").is_some(),
+        // The rule of `fixtures_dir`: an empty GRASPMOLMO_FIXTURES is the built-in set.
+        std::env::var_os("GRASPMOLMO_FIXTURES").is_some_and(|p| !p.is_empty()),
         "{}: missing from the built-in fixture set",
         grads.display()
     );
