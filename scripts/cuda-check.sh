@@ -15,9 +15,23 @@ source scripts/cuda-env.sh
 set -euo pipefail
 # Its own target folder beside the toolkit cache: the kernels' nvcc build (most of a cold check)
 # is kept between runs and clones on this machine, and the CPU build's target/ is left alone.
-# A caller that names CARGO_TARGET_DIR (CI: the cached folder of the test build) shares it: the
-# proc macros and build scripts of that build are reused, and the nvcc output is kept there.
-export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-${CARGO_TARGET_DIR:-$venv/target}}"
+# With --no-link a caller that names CARGO_TARGET_DIR (CI: the cached folder of the test build)
+# shares it: the proc macros and build scripts of that build are reused, and the nvcc output is
+# kept there.
+#
+# --no-link (the compile check) compiles candle's kernels with NVVM at -O1 (`-Xcicc -O1`): the
+# front end, the template instantiations, NVVM and ptxas all run, so a kernel that does not build
+# with this toolkit still fails, but nvcc takes half the time (2-core EPYC: `mmq_instance_q8_0.cu`
+# 39 s -> 21 s, `quantized.cu` to PTX 24 s -> 4 s; -O0 is no check: cicc cannot lower the dp4a
+# intrinsics of `quantized.cu` without optimisation). Kernels built that way are never linked: a
+# linked build (no --no-link) compiles them as candle does, in its own target folder, since cargo
+# does not rebuild a build script's output when only NVCC_APPEND_FLAGS changes.
+if [ "${1:-}" = "--no-link" ]; then
+    export NVCC_APPEND_FLAGS="-Xcicc -O1${NVCC_APPEND_FLAGS:+ $NVCC_APPEND_FLAGS}"
+    export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${GRASPMOLMO_CUDA_TARGET:-$venv/target}-check}"
+else
+    export CARGO_TARGET_DIR="${GRASPMOLMO_CUDA_TARGET:-$venv/target}"
+fi
 # candle-kernels' build script (cudaforge) runs nvcc on half the cores by default: one on a
 # 2-core machine, 532 s for its kernels there; all cores halve that.
 export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"

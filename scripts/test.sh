@@ -135,7 +135,9 @@ fi
 build_tests() {
     # The test targets only (`--lib --bins --tests`): the examples, which no test runs, are
     # compile-checked by the CUDA check instead (check mode, far cheaper than building them).
-    cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --no-run \
+    # `--timings`: cargo's per-crate report of the build (an HTML page in the target folder's
+    # cargo-timings/), so a note can say which crates the build's minutes went to.
+    cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --no-run --timings \
         --lib --bins --tests --message-format=json-render-diagnostics > "$bins_json"
     # Doc tests are compiled by rustdoc when they run: here, before the target folder is shared.
     cargo test --workspace --locked ${FEATURES:+--features "$FEATURES"} --doc
