@@ -4,9 +4,9 @@
 # CUDA_COMPUTE_CAP) and the trainer's `nccl` (cudarc's NCCL bindings); then, unless --no-link,
 # links the `graspmolmo` and `graspmolmo-train` binaries against the toolkit's libraries, NCCL
 # and a driver stub. Toolkit from PyPI wheels (scripts/cuda-env.sh, cached). `.ci/run` runs it
-# with --no-link through scripts/test.sh, beside the tests (cold on 2 cores: most of it nvcc on
-# candle's kernels, ~9 min of CPU; a minute or two once the target folder has them; a link build
-# compiles the workspace once more).
+# with --no-link through scripts/test.sh, beside the tests (cold on 2 cores: ~12 min of CPU, about
+# half of it nvcc on candle's kernels; a minute or two once the target folder has them; a link
+# build compiles the workspace once more).
 #   scripts/cuda-check.sh [--no-link]   # CUDA_COMPUTE_CAP=80 ... for PTX that newer GPUs JIT
 set -euo pipefail
 cd "$(dirname "$0")/.."
