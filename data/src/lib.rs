@@ -2,8 +2,10 @@
 //! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
 //! token layout), the point syntax of Molmo/GraspMolmo answers, scene geometry and grasp points,
 //! the readers of the released datasets (PRISM, TaskGrasp-Image, PixMo), and PRISM data
-//! generation (`datagen`: assets, scenes, rendering, observation files, task matching).
+//! generation (`datagen`: assets, scenes, rendering, observation files, task matching), and
+//! drawing on images (`raster`) with the charts made of it (`chart`).
 
+pub mod chart;
 pub mod cloud;
 pub mod datagen;
 pub mod datasets;
@@ -18,6 +20,7 @@ pub mod npy;
 pub mod points;
 pub mod preprocess;
 pub mod prompt;
+pub mod raster;
 pub mod rng;
 pub mod sample_scene;
 pub mod tokenizer;

@@ -2,11 +2,13 @@
 //! groups, clipping, schedule and AdamW of the original Molmo training code; checkpoints in the
 //! Hugging Face layout with the optimizer, scheduler, sampler and RNG state beside them, so a run
 //! resumes bit for bit; the paper's datasets as sources (PRISM, TaskGrasp-Image); and a synthetic
-//! pointing dataset for showing that training learns.
+//! pointing dataset for showing that training learns; its curves (`curves`: metrics.jsonl drawn
+//! as a PNG).
 
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod curves;
 pub mod data;
 pub mod dist;
 mod error;

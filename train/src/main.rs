@@ -19,7 +19,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
     name = "graspmolmo-train",
     version,
     about = "Fine-tune Molmo / GraspMolmo on a weighted data mixture (loss, groups, AdamW and schedule of the original).",
-    after_help = "Writes <run.out>/checkpoints/step-NNNNNN/ (Hugging Face layout: loads in `graspmolmo predict --model`), <run.out>/metrics.jsonl (one JSON object per step) and <run.out>/config.toml.\nExit codes: 0 done, 1 failure, 2 bad config or input, 4 non-finite loss (the last good checkpoint is kept)."
+    after_help = "Writes <run.out>/checkpoints/step-NNNNNN/ (Hugging Face layout: loads in `graspmolmo predict --model`), <run.out>/metrics.jsonl (one JSON object per step; `graspmolmo-train plot <run.out>` draws it) and <run.out>/config.toml.\nExit codes: 0 done, 1 failure, 2 bad config or input, 4 non-finite loss (the last good checkpoint is kept)."
 )]
 #[command(args_conflicts_with_subcommands = true)]
 struct Cli {
@@ -77,6 +77,19 @@ enum Sub {
         crops: usize,
         #[arg(long, default_value_t = 16)]
         lora_rank: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Draw a run's training curves from its metrics.jsonl as a PNG: the loss per target token
+    /// against steps (each step's and a running mean) and the accuracy (next-token, and the
+    /// held-out eval's points at each eval). Works on a run in progress.
+    Plot {
+        /// The run folder (`run.out`), or its metrics.jsonl.
+        run: PathBuf,
+        /// The PNG to write (default: curves.png beside metrics.jsonl).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print what was drawn as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -306,6 +319,27 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     }
     if let Some(sub @ Sub::Plan { .. }) = &cli.command {
         return plan(sub);
+    }
+    if let Some(Sub::Plot { run, out, json }) = &cli.command {
+        let s = graspmolmo_train::curves::write_curves(run, out.as_deref())?;
+        if *json {
+            println!("{}", serde_json::to_string(&s)?);
+        } else {
+            let loss = |l: Option<f64>| l.map_or("-".into(), |l| format!("{l:.4}"));
+            println!(
+                "{}: {} steps, loss {} -> {}{}",
+                s.png.display(),
+                s.steps,
+                loss(s.first_loss),
+                loss(s.last_loss),
+                s.evals.last().map_or(String::new(), |(step, a)| format!(
+                    "; {} evals, the last (step {step}) {:.1}%",
+                    s.evals.len(),
+                    100.0 * a
+                ))
+            );
+        }
+        return Ok(());
     }
     if let Some(Sub::Inspect {
         config,

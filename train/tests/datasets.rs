@@ -165,6 +165,33 @@ fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {
     assert_eq!(s["steps"], 2);
     assert_eq!(s["skipped_examples"], 0);
     assert!(s["last_checkpoint"].as_str().is_some());
+    // `plot` draws the run's metrics (the losses the run logged) as curves.png beside them.
+    let run = cfg.parent().unwrap().join("out");
+    let o = bin().arg("plot").arg(&run).arg("--json").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(p["steps"], 2);
+    let logged: Vec<f64> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["ce_loss"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(p["first_loss"].as_f64(), logged.first().copied());
+    assert_eq!(p["last_loss"].as_f64(), logged.last().copied());
+    let png = graspmolmo_data::RgbImage::open(run.join("curves.png")).unwrap();
+    assert!(png.width > 0 && png.height > 0);
+    // A folder without metrics is exit code 2, naming the file.
+    let o = bin()
+        .arg("plot")
+        .arg(cfg.parent().unwrap())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("metrics.jsonl"));
 }
 
 /// Issue 21, acceptance 5: `inspect` reads a generated PRISM set unchanged; every sample it shows

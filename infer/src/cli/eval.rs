@@ -205,7 +205,7 @@ fn write_chart(out: &Path, s: &Summary) -> anyhow::Result<()> {
         )))
         .collect();
     let title = format!("{} {} top-1 by {}", s.benchmark, s.split, s.group_by);
-    let png = graspmolmo_infer::draw::accuracy_chart(&title, &groups)
+    let png = graspmolmo_data::chart::accuracy_chart(&title, &groups)
         .encode_png()
         .map_err(InferError::from)?;
     graspmolmo_weights::fsutil::write_atomic(&out.join("chart.png"), &png)
