@@ -147,22 +147,24 @@ pub fn curves_chart(title: &str, metrics: &[StepMetrics]) -> RgbImage {
         },
         Panel {
             title: "accuracy".into(),
-            series: vec![
-                series(
-                    format!("next-token, {mean_label}"),
-                    running_mean(&acc, window),
-                    chart::ORANGE,
-                    2.0,
-                    false,
-                ),
+            // The eval's series only when the run evaluated (no empty legend entry).
+            series: std::iter::once(series(
+                format!("next-token, {mean_label}"),
+                running_mean(&acc, window),
+                chart::ORANGE,
+                2.0,
+                false,
+            ))
+            .chain((!evals.is_empty()).then(|| {
                 series(
                     "held-out eval (points)".into(),
                     evals,
                     chart::GREEN,
                     2.0,
                     true,
-                ),
-            ],
+                )
+            }))
+            .collect(),
             y_range: Some([0.0, 1.0]),
             percent: true,
         },
