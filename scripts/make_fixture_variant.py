@@ -40,10 +40,12 @@ import math
 import os
 import re
 import shutil
-import struct
 import sys
 import tarfile
 import xml.etree.ElementTree as ET
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from safetensors_io import read_safetensors, write_safetensors  # noqa: E402  (standard library)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -241,39 +243,6 @@ def parse_variant(out):
 # --------------------------------------------------------------------------------------------
 # molmo-tiny-pointer: one identity layer more
 # --------------------------------------------------------------------------------------------
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        n = struct.unpack("<Q", f.read(8))[0]
-        header = json.loads(f.read(n))
-        data = f.read()
-    meta = header.pop("__metadata__", None)
-    tensors = {}
-    for name, t in header.items():
-        a, b = t["data_offsets"]
-        tensors[name] = (t["dtype"], t["shape"], data[a:b])
-    return meta, tensors
-
-
-def write_safetensors(path, meta, tensors):
-    header, chunks, off = {}, [], 0
-    if meta is not None:
-        header["__metadata__"] = meta
-    for name in sorted(tensors):
-        dtype, shape, raw = tensors[name]
-        header[name] = {"dtype": dtype, "shape": shape, "data_offsets": [off, off + len(raw)]}
-        chunks.append(raw)
-        off += len(raw)
-    h = json.dumps(header, separators=(",", ":")).encode()
-    h += b" " * (-len(h) % 8)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<Q", len(h)))
-        f.write(h)
-        for c in chunks:
-            f.write(c)
-    os.replace(tmp, path)
 
 
 def add_identity_layer(model_dir):

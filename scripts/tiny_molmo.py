@@ -32,7 +32,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from make_fixture_variant import read_safetensors, write_safetensors  # noqa: E402  (standard library)
+from safetensors_io import read_safetensors, write_safetensors  # noqa: E402  (standard library)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GREEDY_STEPS = 20
