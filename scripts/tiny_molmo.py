@@ -56,7 +56,7 @@ DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32
 
 def load(path):
     """Every tensor of a safetensors file as a NumPy array (bfloat16 widened to float32, exact),
-    read with make_fixture_variant's reader."""
+    read with scripts/safetensors_io.py."""
     _, tensors = read_safetensors(path)
     out = {}
     for name, (dtype, shape, raw) in tensors.items():

@@ -136,17 +136,21 @@ fn tick_label(v: f64, step: f64, percent: bool) -> String {
     }
 }
 
-/// The finite range of the points of all series (`None` when there are none).
-fn extent(series: &[Series], axis: usize) -> Option<[f64; 2]> {
-    let mut r: Option<[f64; 2]> = None;
-    for p in series.iter().flat_map(|s| &s.points) {
-        if !(p[0].is_finite() && p[1].is_finite()) {
-            continue;
-        }
-        let v = p[axis];
-        r = Some(r.map_or([v, v], |[a, b]| [a.min(v), b.max(v)]));
-    }
-    r
+/// Whether a point is drawn (both coordinates finite).
+fn finite(p: &[f64; 2]) -> bool {
+    p[0].is_finite() && p[1].is_finite()
+}
+
+/// The range along `axis` of the finite points of `series` (`None` when there are none).
+fn extent<'a>(series: impl IntoIterator<Item = &'a Series>, axis: usize) -> Option<[f64; 2]> {
+    series
+        .into_iter()
+        .flat_map(|s| &s.points)
+        .filter(|p| finite(p))
+        .map(|p| p[axis])
+        .fold(None, |r, v| {
+            Some(r.map_or([v, v], |[a, b]: [f64; 2]| [a.min(v), b.max(v)]))
+        })
 }
 
 /// Widens an empty range so that it can be drawn.
@@ -168,8 +172,8 @@ pub fn line_chart(title: &str, x_label: &str, panels: &[Panel]) -> RgbImage {
     let height = top + n * panel_h + (n - 1) * gap + 48;
     let mut img = canvas(width as usize, height as usize, [255; 3]);
     text(&mut img, left, 12, title, 2, INK);
-    let all: Vec<Series> = panels.iter().flat_map(|p| p.series.clone()).collect();
-    let [x0, x1] = widen(extent(&all, 0).unwrap_or([0.0, 1.0]));
+    let all = panels.iter().flat_map(|p| &p.series);
+    let [x0, x1] = widen(extent(all, 0).unwrap_or([0.0, 1.0]));
     let plot_w = width - left - right;
     let x_of = |x: f64| left as f64 + (x - x0) / (x1 - x0) * plot_w as f64;
     let x_step = tick_step(x1 - x0);
@@ -213,10 +217,9 @@ pub fn line_chart(title: &str, x_label: &str, panels: &[Panel]) -> RgbImage {
         rect(&mut img, left, py, left, py + ph, INK);
         rect(&mut img, left, py + ph, left + plot_w, py + ph, INK);
         for s in &panel.series {
-            let inside = |p: &[f64; 2]| p[0].is_finite() && p[1].is_finite();
             let mut last: Option<[f64; 2]> = None;
             for p in &s.points {
-                if !inside(p) {
+                if !finite(p) {
                     last = None;
                     continue;
                 }

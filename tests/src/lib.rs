@@ -6,12 +6,21 @@ use std::path::{Path, PathBuf};
 pub mod franka_sim;
 pub mod https;
 
+/// The folder `$GRASPMOLMO_FIXTURES` names; unset or empty means the built-in set.
+fn named_fixtures() -> Option<PathBuf> {
+    std::env::var_os("GRASPMOLMO_FIXTURES")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+}
+
 /// The fixture root: `$GRASPMOLMO_FIXTURES` if set, else this crate's `fixtures/` folder.
 pub fn fixtures_dir() -> PathBuf {
-    match std::env::var_os("GRASPMOLMO_FIXTURES") {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures"),
-    }
+    named_fixtures().unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures"))
+}
+
+/// Whether the tests read the built-in fixture set (`tests/fixtures`), not a named one.
+pub fn builtin_fixtures() -> bool {
+    named_fixtures().is_none()
 }
 
 /// The device the parity tests run on: `$GRASPMOLMO_TEST_DEVICE` = `cpu` (the default) or

@@ -137,8 +137,7 @@ fn has_reference_step() -> bool {
         return true;
     }
     assert!(
-        // The rule of `fixtures_dir`: an empty GRASPMOLMO_FIXTURES is the built-in set.
-        std::env::var_os("GRASPMOLMO_FIXTURES").is_some_and(|p| !p.is_empty()),
+        !graspmolmo_tests::builtin_fixtures(),
         "{}: missing from the built-in fixture set",
         grads.display()
     );
