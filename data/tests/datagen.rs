@@ -571,3 +571,34 @@ fn a_library_folder_reads_back_and_plain_acronym_files_get_their_grasp_points() 
     let e = read_library(dir.path()).unwrap_err().to_string();
     assert!(e.contains("Mug"), "{e}");
 }
+
+#[test]
+fn a_one_object_config_composes_scenes_of_one_object_with_one_grasp_per_view() {
+    // `datagen --objects 1-1`: the original rejects arrangements of fewer than two objects and
+    // views of fewer than two visible grasps; a one-object config asks for one of each.
+    let (assets, _) = builtin(SEED);
+    let cfg = SceneConfig {
+        objects: (1, 2),
+        min_annotations_per_view: 1,
+        views: 3,
+        ..SceneConfig::default()
+    };
+    for i in 0..4 {
+        let scene = compose(&assets, &cfg, SEED, i).unwrap();
+        let objects = scene
+            .nodes
+            .iter()
+            .filter(|n| matches!(n.kind, graspmolmo_data::datagen::scene::NodeKind::Object(_)))
+            .count();
+        assert_eq!(objects, 1, "scene {i}");
+        assert_eq!(scene.views.len(), 3);
+        for v in &scene.views {
+            assert!(!v.annotations.is_empty(), "scene {i}");
+            let node = scene.annotations[v.annotations[0]].node;
+            assert!(v
+                .annotations
+                .iter()
+                .all(|&a| scene.annotations[a].node == node));
+        }
+    }
+}

@@ -71,11 +71,11 @@ fn prism_training_prompts_and_targets_equal_the_index() {
         close(&[p.x, p.y], &f64s(&w["point_percent"]), "point_percent");
         let (wd, ht) = (view.rgb.width, view.rgb.height);
         assert_eq!(
-            prism::training_target(row, obs, wd, ht, true),
+            prism::training_target(row, obs, wd, ht, prism::PrismTarget::Cot),
             w["target_cot"].as_str().unwrap()
         );
         assert_eq!(
-            prism::training_target(row, obs, wd, ht, false),
+            prism::training_target(row, obs, wd, ht, prism::PrismTarget::Point),
             w["target_plain"].as_str().unwrap()
         );
         assert_eq!(

@@ -108,7 +108,7 @@ pub struct DataConfig {
 pub struct SourceConfig {
     pub name: String,
     /// `jsonl` (GraspMolmo's packaged samples, `path`), `prism` (the allenai/PRISM folder,
-    /// `path`, `split`, `cot`), `taskgrasp-image` (the TaskGrasp-Image folder, `path`, `split`
+    /// `path`, `split`, `target`), `taskgrasp-image` (the TaskGrasp-Image folder, `path`, `split`
     /// mode, `fold`, `all_positives`) or `synthetic-pointing`.
     pub kind: String,
     /// Share of the mixture (normalised over all sources); leave out for a source in a group.
@@ -170,9 +170,12 @@ pub struct SourceConfig {
     /// taskgrasp-image: the fold (default 0).
     #[serde(default)]
     pub fold: Option<u32>,
-    /// prism: targets with the chain of thought (default true, as GraspMolmo trained).
+    /// prism: what an example asks and answers: `cot` (default: the task, answered with the
+    /// chain of thought, as GraspMolmo trained), `point` (the task, the point alone) or `object`
+    /// ("point to the object", answered "The mug is here." and the point; for one-object views,
+    /// a curriculum's first stage).
     #[serde(default)]
-    pub cot: Option<bool>,
+    pub target: Option<String>,
     /// taskgrasp-image: one example per positive grasp instead of the reference's last positive.
     #[serde(default)]
     pub all_positives: bool,
@@ -388,6 +391,12 @@ impl RunConfig {
             return bad("data.sources is empty".into());
         }
         for s in &self.data.sources {
+            if s.target.is_some() && s.kind != "prism" {
+                return bad(format!(
+                    "data source {:?}: target is a prism option",
+                    s.name
+                ));
+            }
             match s.kind.as_str() {
                 "jsonl" => match &s.path {
                     Some(p) if p.is_file() => {}
@@ -423,6 +432,14 @@ impl RunConfig {
                             s.split.as_deref().unwrap_or(""),
                             if s.kind == "prism" { "train or test" } else { "t, o or i" }
                         ));
+                    }
+                    if let Some(t) = &s.target {
+                        if graspmolmo_data::datasets::prism::PrismTarget::parse(t).is_none() {
+                            return bad(format!(
+                                "data source {:?}: target {t:?} is not cot, point or object",
+                                s.name
+                            ));
+                        }
                     }
                 }
                 "synthetic-pointing" => {

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use graspmolmo_data::datasets::prism::{self, Prism, PrismRow, Split};
+use graspmolmo_data::datasets::prism::{self, Prism, PrismRow, PrismTarget, Split};
 use graspmolmo_data::datasets::taskgrasp::{Positives, TaskGraspImage, TgTrainExample};
 
 use crate::data::{Dataset, Example, ImageSource, Message, SplitMix64};
@@ -17,11 +17,11 @@ pub struct PrismSource {
     name: String,
     data: Prism,
     rows: Vec<PrismRow>,
-    cot: bool,
+    target: PrismTarget,
 }
 
 impl PrismSource {
-    pub fn open(name: &str, root: &Path, split: Split, cot: bool) -> Result<Self> {
+    pub fn open(name: &str, root: &Path, split: Split, target: PrismTarget) -> Result<Self> {
         let data = Prism::open(root)?;
         let rows = data.rows(split)?;
         if rows.is_empty() {
@@ -34,7 +34,7 @@ impl PrismSource {
             name: name.into(),
             data,
             rows,
-            cot,
+            target,
         })
     }
 }
@@ -67,10 +67,10 @@ impl Dataset for PrismSource {
                     row.scene_path, row.view_id, row.obs_id
                 ))
             })?;
-        let target = prism::training_target(row, obs, view.rgb.width, view.rgb.height, self.cot);
+        let target = prism::training_target(row, obs, view.rgb.width, view.rgb.height, self.target);
         Ok(Example {
             messages: vec![Message {
-                prompt: row.prompt(),
+                prompt: self.target.prompt(row),
                 target,
             }],
             image: ImageSource::Decoded(view.rgb),

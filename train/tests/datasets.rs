@@ -202,7 +202,7 @@ fn inspect_reads_a_generated_prism_set() {
         return;
     }
     use graspmolmo_data::datagen::{assets, pipeline, scene::SceneConfig};
-    use graspmolmo_data::datasets::prism::{training_target, Prism, Split};
+    use graspmolmo_data::datasets::prism::{training_target, Prism, PrismTarget, Split};
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("generated");
     let cfg = pipeline::DatagenConfig {
@@ -235,7 +235,10 @@ fn inspect_reads_a_generated_prism_set() {
             .view(&r.view_id)
             .unwrap();
         let obs = &view.obs[view.obs_index(&r.obs_id).unwrap()];
-        want.insert((r.prompt(), training_target(&r, obs, 160, 120, true)));
+        want.insert((
+            r.prompt(),
+            training_target(&r, obs, 160, 120, PrismTarget::Cot),
+        ));
     }
     assert!(!want.is_empty());
     let text = format!(

@@ -261,21 +261,27 @@ fn bad_configs_and_examples_are_typed_errors() {
         r#"{ name = "prism", kind = "jsonl", weight = 1.0, path = "no/such/file.jsonl" }"#,
     );
     assert!(e.contains("prism") && e.contains("does not exist"), "{e}");
-    let (_, e) = rejected(
-        "radius.toml",
-        "seed = 2 }",
-        "seed = 2, shape_radius = [0.3, 0.2] }",
-    );
-    assert!(e.contains("shapes-b") && e.contains("shape_radius"), "{e}");
-    let (_, e) = rejected(
-        "anonymous.toml",
-        "seed = 2 }",
-        "seed = 2, anonymous = true }",
-    );
-    assert!(
-        e.contains("shapes-b") && e.contains("shapes = [1, 1]"),
-        "{e}"
-    );
+    // Options of one source kind that the source rejects, each named with the source.
+    for (file, to, why) in [
+        (
+            "radius.toml",
+            "seed = 2, shape_radius = [0.3, 0.2] }",
+            "shape_radius",
+        ),
+        (
+            "anonymous.toml",
+            "seed = 2, anonymous = true }",
+            "shapes = [1, 1]",
+        ),
+        (
+            "target.toml",
+            "seed = 2, target = \"point\" }",
+            "target is a prism option",
+        ),
+    ] {
+        let (_, e) = rejected(file, "seed = 2 }", to);
+        assert!(e.contains("shapes-b") && e.contains(why), "{file}: {e}");
+    }
     // The CLI exits 2 on a bad config.
     let out = bin().arg("--config").arg(&unknown).output().unwrap();
     assert_eq!(out.status.code(), Some(2));

@@ -668,7 +668,8 @@ fn arrange(
         )?);
     }
     let placed = place(assets, hulls, chosen, top, half, cfg, rng);
-    if placed.len() < 2 {
+    // The original retries with fewer than two objects placed; a one-object config needs one.
+    if placed.len() < cfg.objects.0.clamp(1, 2) {
         return Ok(None);
     }
     let mut annotations = Vec::new();

@@ -541,20 +541,110 @@ pub fn percent_point(px: [f64; 2], width: usize, height: usize) -> Point {
     }
 }
 
-/// A PRISM training example (§3.10): the prompt and the target, with CoT (the variant
-/// GraspMolmo trained on: the task, the row's grasp description, a blank line, the point) or the
-/// point alone. The point is the row's obs `grasp_point_px` over the view's image size.
+/// What a PRISM training example asks and answers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PrismTarget {
+    /// §3.10's chain of thought (the variant GraspMolmo trained on): the task, the row's grasp
+    /// description, a blank line, the point.
+    #[default]
+    Cot,
+    /// The task's point alone.
+    Point,
+    /// "point to the object" (no task): "The mug is here." and the point, the category in
+    /// lower case. For views of one object (`datagen --objects 1-1`), where the answer's
+    /// category comes from the image: a curriculum's first stage, which keeps the image's
+    /// variation alive in a model trained from random weights (see the README's learning check).
+    Object,
+}
+
+/// The prompt of a [`PrismTarget::Object`] example.
+pub const OBJECT_PROMPT: &str = "point to the object";
+
+impl PrismTarget {
+    /// `cot`, `point` or `object`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "cot" => Some(PrismTarget::Cot),
+            "point" => Some(PrismTarget::Point),
+            "object" => Some(PrismTarget::Object),
+            _ => None,
+        }
+    }
+
+    /// The prompt of `row` under this target.
+    pub fn prompt(self, row: &PrismRow) -> String {
+        match self {
+            PrismTarget::Cot | PrismTarget::Point => row.prompt(),
+            PrismTarget::Object => OBJECT_PROMPT.to_string(),
+        }
+    }
+}
+
+/// A PRISM training example's target (§3.10, or the point alone, or the object's; see
+/// [`PrismTarget`]). The point is the row's obs `grasp_point_px` over the view's image size.
 pub fn training_target(
     row: &PrismRow,
     obs: &PrismObs,
     width: usize,
     height: usize,
-    cot: bool,
+    target: PrismTarget,
 ) -> String {
     let point = percent_point(obs.grasp_point_px, width, height);
-    if cot {
-        graspmolmo_target(&row.task, &row.matching_grasp_desc, point)
-    } else {
-        point_xml(point)
+    match target {
+        PrismTarget::Cot => graspmolmo_target(&row.task, &row.matching_grasp_desc, point),
+        PrismTarget::Point => point_xml(point),
+        PrismTarget::Object => format!(
+            "The {} is here. {}",
+            obs.annotation.object_category.to_lowercase(),
+            point_xml(point)
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_target_asks_and_answers_its_own_form() {
+        let row = PrismRow {
+            row: 0,
+            scene_path: "s.hdf5".into(),
+            scene_id: "s".into(),
+            view_id: "view_0".into(),
+            obs_id: "obs_0".into(),
+            task: "pour me some tea".into(),
+            original_grasp_desc: "o".into(),
+            matching_grasp_desc: "on the handle".into(),
+        };
+        let obs = PrismObs {
+            obs_id: "obs_0".into(),
+            grasp: CameraFromGrasp::identity(),
+            grasp_point: [0.0; 3],
+            grasp_point_px: [80.0, 30.0],
+            annotation: Annotation {
+                object_category: "Teapot".into(),
+                ..Annotation::default()
+            },
+        };
+        let point = "<point x=\"50.0\" y=\"25.0\" alt=\"Where to grasp the object\">Where to grasp the object</point>";
+        let t = |target| training_target(&row, &obs, 160, 120, target);
+        assert_eq!(t(PrismTarget::Point), point);
+        assert!(t(PrismTarget::Cot).contains("\"on the handle\".\n\n"));
+        assert!(t(PrismTarget::Cot).ends_with(point));
+        assert_eq!(
+            t(PrismTarget::Object),
+            format!("The teapot is here. {point}")
+        );
+        assert_eq!(PrismTarget::Object.prompt(&row), OBJECT_PROMPT);
+        assert_eq!(PrismTarget::Point.prompt(&row), row.prompt());
+        for (s, t) in [
+            ("cot", PrismTarget::Cot),
+            ("point", PrismTarget::Point),
+            ("object", PrismTarget::Object),
+        ] {
+            assert_eq!(PrismTarget::parse(s), Some(t));
+        }
+        assert_eq!(PrismTarget::parse("CoT"), None);
     }
 }

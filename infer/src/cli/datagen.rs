@@ -33,6 +33,35 @@ impl DatagenArgs {
     }
 }
 
+/// `LO-HI` (or `N`) objects per scene, 1 <= LO <= HI.
+fn parse_objects(s: &str) -> Result<(usize, usize), String> {
+    let (lo, hi) = s.split_once('-').unwrap_or((s, s));
+    let num = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("{s:?} is not LO-HI (e.g. 6-11)"))
+    };
+    let (lo, hi) = (num(lo)?, num(hi)?);
+    if lo == 0 || lo > hi {
+        return Err(format!("{s:?}: need 1 <= LO <= HI"));
+    }
+    Ok((lo, hi))
+}
+
+/// `LO-HI` metres, 0 < LO <= HI.
+fn parse_distance(s: &str) -> Result<(f64, f64), String> {
+    let bad = || format!("{s:?} is not LO-HI in metres (e.g. 0.25-1.25)");
+    let (lo, hi) = s.split_once('-').ok_or_else(bad)?;
+    let (lo, hi) = (
+        lo.trim().parse::<f64>().map_err(|_| bad())?,
+        hi.trim().parse::<f64>().map_err(|_| bad())?,
+    );
+    if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+        return Err(format!("{s:?}: need 0 < LO <= HI"));
+    }
+    Ok((lo, hi))
+}
+
 /// A generation run.
 #[derive(clap::Args)]
 pub struct RunArgs {
@@ -68,6 +97,15 @@ pub struct RunArgs {
     width: usize,
     #[arg(long, default_value_t = 480)]
     height: usize,
+    /// Objects per scene, `LO-HI` (inclusive; one instance per category, capped by the number of
+    /// categories): the original's 6-11, or fewer for a curriculum (`1-1`: one object per scene; a
+    /// view then needs one visible annotated grasp instead of two).
+    #[arg(long, default_value = "6-11", value_parser = parse_objects)]
+    objects: (usize, usize),
+    /// Camera distance to the table point it looks at, `LO-HI` in metres (the original's
+    /// 0.25-1.25; nearer cameras make larger objects, for a curriculum's first stage).
+    #[arg(long, default_value = "0.25-1.25", value_parser = parse_distance)]
+    camera_distance: (f64, f64),
     /// Scene i goes to the test split when i % test-every == 0.
     #[arg(long, default_value_t = 10)]
     test_every: usize,
@@ -120,6 +158,12 @@ impl RunArgs {
                 width: self.width,
                 height: self.height,
                 mode: Mode::parse(&self.mode).unwrap_or(Mode::Compat),
+                objects: (self.objects.0, self.objects.1 + 1),
+                distance: self.camera_distance,
+                // A view needs two visible annotated grasps, one with a single object.
+                min_annotations_per_view: SceneConfig::default()
+                    .min_annotations_per_view
+                    .min(self.objects.0),
                 ..SceneConfig::default()
             },
             test_every: self.test_every.max(1),
@@ -269,5 +313,23 @@ impl AssetsCmd {
         }
         eprintln!("wrote {} objects to {}", library.len(), self.out.display());
         Ok(0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{parse_distance, parse_objects};
+
+    #[test]
+    fn objects_are_an_inclusive_range_or_one_count() {
+        assert_eq!(parse_objects("6-11"), Ok((6, 11)));
+        assert_eq!(parse_objects("1"), Ok((1, 1)));
+        for bad in ["0-3", "4-2", "a-b", "", "3-"] {
+            assert!(parse_objects(bad).is_err(), "{bad}");
+        }
+        assert_eq!(parse_distance("0.25-1.25"), Ok((0.25, 1.25)));
+        for bad in ["0-1", "1-0.5", "x-1", "0.5", "nan-1"] {
+            assert!(parse_distance(bad).is_err(), "{bad}");
+        }
     }
 }
