@@ -8,13 +8,15 @@ use crate::RgbImage;
 
 const INK: [u8; 3] = [30, 30, 30];
 const GRID: [u8; 3] = [225, 225, 225];
-const GREY: [u8; 3] = [170, 170, 170];
+/// Axis labels of secondary text; also a baseline's series.
+pub const GREY: [u8; 3] = [170, 170, 170];
 /// The run's colour in every chart.
 pub const BLUE: [u8; 3] = [40, 90, 255];
 /// A lighter blue for raw per-step values behind their mean.
 pub const LIGHT_BLUE: [u8; 3] = [170, 195, 255];
 pub const GREEN: [u8; 3] = [30, 160, 60];
 pub const ORANGE: [u8; 3] = [240, 140, 20];
+pub const PURPLE: [u8; 3] = [150, 60, 200];
 
 /// A bar chart of accuracy per group beside the random baseline: `groups` are (label, top-1,
 /// random expectation) in [0, 1]. Bars in blue (the run) and grey (random), a 0-100% axis with

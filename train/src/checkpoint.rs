@@ -91,6 +91,11 @@ pub fn step_dir_name(step: u64) -> String {
     format!("step-{step:06}")
 }
 
+/// The step of a checkpoint folder name (`step-000010` -> 10); `None` for any other name.
+pub fn parse_step_dir_name(name: &str) -> Option<u64> {
+    name.strip_prefix("step-")?.parse().ok()
+}
+
 static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// Writes the checkpoint of `step` under `root` atomically; returns its folder. Every rank
@@ -452,10 +457,7 @@ pub fn latest(root: &Path) -> Option<PathBuf> {
     let mut best: Option<(u64, PathBuf)> = None;
     for e in std::fs::read_dir(root).ok()?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let Some(step) = name
-            .strip_prefix("step-")
-            .and_then(|s| s.parse::<u64>().ok())
-        else {
+        let Some(step) = parse_step_dir_name(&name) else {
             continue;
         };
         if e.path().join(STATE_FILE).is_file() && best.as_ref().is_none_or(|(s, _)| step > *s) {
@@ -470,10 +472,7 @@ pub fn prune(root: &Path, keep: usize) -> Result<()> {
     let mut steps: Vec<(u64, PathBuf)> = Vec::new();
     for e in std::fs::read_dir(root).map_err(io(root))?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if let Some(step) = name
-            .strip_prefix("step-")
-            .and_then(|s| s.parse::<u64>().ok())
-        {
+        if let Some(step) = parse_step_dir_name(&name) {
             steps.push((step, e.path()));
         } else if name.starts_with(".step-") && name.contains(".partial") {
             let _ = std::fs::remove_dir_all(e.path());

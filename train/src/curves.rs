@@ -1,7 +1,9 @@
 //! Training curves: a run's `metrics.jsonl` (one [`crate::run::MetricsLine`] per step) read back
 //! and drawn as a PNG (`graspmolmo-train plot RUN`): the loss against steps (each step's, and
 //! its running mean), and the accuracy (the step's next-token accuracy on its loss tokens, and the
-//! held-out evaluation's point accuracy at each eval). Drawn with `graspmolmo_data::chart`.
+//! held-out evaluation's point accuracy at each eval, and the held-out PRISM top-1 of the
+//! checkpoints evaluated into `RUN/evals/step-NNNNNN/` by `graspmolmo eval prism --out`, beside
+//! its random baseline). Drawn with `graspmolmo_data::chart`.
 
 use std::path::{Path, PathBuf};
 
@@ -40,6 +42,62 @@ pub struct CurvesSummary {
     pub last_loss: Option<f64>,
     /// (step, held-out point accuracy) of every eval.
     pub evals: Vec<(u64, f64)>,
+    /// The PRISM evaluations of the run's checkpoints (`RUN/evals/step-NNNNNN/summary.json`).
+    pub prism_evals: Vec<PrismEval>,
+}
+
+/// One `graspmolmo eval prism` of a checkpoint: its top-1 and the random baseline's expectation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrismEval {
+    pub step: u64,
+    pub samples: u64,
+    pub top1: f64,
+    pub random_expected: f64,
+}
+
+/// The folder a run's checkpoint evaluations go in: `RUN/evals/step-NNNNNN` holds the output of
+/// `graspmolmo eval prism --model RUN/checkpoints/step-NNNNNN --out RUN/evals/step-NNNNNN`.
+pub const EVALS_DIR: &str = "evals";
+
+/// The evaluations in `run/evals/step-*/summary.json`, by step; none when the folder is absent.
+/// A summary that does not parse is an error naming it.
+pub fn read_prism_evals(run: &Path) -> Result<Vec<PrismEval>> {
+    let dir = run.join(EVALS_DIR);
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(step) = crate::checkpoint::parse_step_dir_name(&name) else {
+            continue;
+        };
+        let path = e.path().join("summary.json");
+        if !path.is_file() {
+            continue;
+        }
+        let bad = |reason: String| TrainError::Data {
+            source_name: path.display().to_string(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
+        #[derive(Deserialize)]
+        struct Summary {
+            samples: u64,
+            top1: f64,
+            random_expected: f64,
+        }
+        let s: Summary =
+            serde_json::from_str(&text).map_err(|e| bad(format!("not an eval summary: {e}")))?;
+        out.push(PrismEval {
+            step,
+            samples: s.samples,
+            top1: s.top1,
+            random_expected: s.random_expected,
+        });
+    }
+    out.sort_by_key(|e| e.step);
+    Ok(out)
 }
 
 /// `metrics.jsonl` of a run folder, or the file itself.
@@ -98,8 +156,9 @@ fn running_mean(v: &[[f64; 2]], window: usize) -> Vec<[f64; 2]> {
     out
 }
 
-/// The two panels (loss; accuracy) of `metrics`, titled `title`.
-pub fn curves_chart(title: &str, metrics: &[StepMetrics]) -> RgbImage {
+/// The two panels (loss; accuracy) of `metrics` and `prism` (checkpoint evaluations), titled
+/// `title`.
+pub fn curves_chart(title: &str, metrics: &[StepMetrics], prism: &[PrismEval]) -> RgbImage {
     let loss: Vec<[f64; 2]> = metrics
         .iter()
         .filter(|m| m.ce_loss.is_finite())
@@ -164,6 +223,27 @@ pub fn curves_chart(title: &str, metrics: &[StepMetrics]) -> RgbImage {
                     true,
                 )
             }))
+            .chain((!prism.is_empty()).then(|| {
+                series(
+                    "PRISM top-1".into(),
+                    prism.iter().map(|e| [e.step as f64, e.top1]).collect(),
+                    chart::PURPLE,
+                    2.0,
+                    true,
+                )
+            }))
+            .chain((!prism.is_empty()).then(|| {
+                series(
+                    "random".into(),
+                    prism
+                        .iter()
+                        .map(|e| [e.step as f64, e.random_expected])
+                        .collect(),
+                    chart::GREY,
+                    1.0,
+                    false,
+                )
+            }))
             .collect(),
             y_range: Some([0.0, 1.0]),
             percent: true,
@@ -189,7 +269,11 @@ pub fn write_curves(run: &Path, out: Option<&Path>) -> Result<CurvesSummary> {
         .and_then(|p| p.file_name())
         .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
     let title = format!("training run {name}: {} steps", metrics.len());
-    let png = curves_chart(&title, &metrics).encode_png()?;
+    let prism = match metrics_file.parent() {
+        Some(run) => read_prism_evals(run)?,
+        None => Vec::new(),
+    };
+    let png = curves_chart(&title, &metrics, &prism).encode_png()?;
     graspmolmo_weights::fsutil::write_atomic(&png_path, &png)?;
     Ok(CurvesSummary {
         metrics: metrics_file,
@@ -201,6 +285,7 @@ pub fn write_curves(run: &Path, out: Option<&Path>) -> Result<CurvesSummary> {
             .iter()
             .filter_map(|m| m.eval_point_accuracy.map(|a| (m.step, a)))
             .collect(),
+        prism_evals: prism,
     })
 }
 
@@ -274,6 +359,37 @@ mod tests {
         assert!(
             green > 13 * 7 + 4 * 20,
             "the eval points and their line: {green}"
+        );
+        let purple = |img: &RgbImage| img.data.chunks(3).filter(|p| *p == chart::PURPLE).count();
+        assert_eq!(purple(&img), 0);
+        assert!(s.prism_evals.is_empty());
+
+        // Checkpoint evaluations in evals/step-*/summary.json join the accuracy panel.
+        for (step, top1) in [(20u64, 0.3), (40, 0.6)] {
+            let d = dir.path().join(format!("evals/step-{step:06}"));
+            std::fs::create_dir_all(&d).unwrap();
+            let summary = serde_json::json!({
+                "benchmark": "prism", "samples": 100, "correct": (top1 * 100.0) as u64,
+                "top1": top1, "random_expected": 0.2, "groups": {},
+            });
+            std::fs::write(d.join("summary.json"), summary.to_string()).unwrap();
+        }
+        std::fs::create_dir_all(dir.path().join("evals/notes")).unwrap();
+        let s = write_curves(dir.path(), None).unwrap();
+        assert_eq!(
+            s.prism_evals
+                .iter()
+                .map(|e| (e.step, e.top1))
+                .collect::<Vec<_>>(),
+            [(20, 0.3), (40, 0.6)]
+        );
+        let img = RgbImage::open(dir.path().join("curves.png")).unwrap();
+        assert!(purple(&img) > 2 * 20, "the PRISM evals: {}", purple(&img));
+        std::fs::write(dir.path().join("evals/step-000040/summary.json"), "{").unwrap();
+        let e = write_curves(dir.path(), None).unwrap_err().to_string();
+        assert!(
+            e.contains("step-000040") && e.contains("summary.json"),
+            "{e}"
         );
     }
 }

@@ -81,8 +81,10 @@ enum Sub {
         json: bool,
     },
     /// Draw a run's training curves from its metrics.jsonl as a PNG: the loss per target token
-    /// against steps (each step's and a running mean) and the accuracy (next-token, and the
-    /// held-out eval's points at each eval). Works on a run in progress.
+    /// against steps (each step's and a running mean) and the accuracy (next-token, the
+    /// held-out eval's points at each eval, and the held-out PRISM top-1 of every checkpoint
+    /// evaluated with `graspmolmo eval prism --model RUN/checkpoints/step-N --out
+    /// RUN/evals/step-N`, beside its random baseline). Works on a run in progress.
     Plot {
         /// The run folder (`run.out`), or its metrics.jsonl.
         run: PathBuf,
@@ -338,6 +340,15 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                     100.0 * a
                 ))
             );
+            for e in &s.prism_evals {
+                println!(
+                    "  eval prism at step {}: top-1 {:.1}% of {} (random {:.1}%)",
+                    e.step,
+                    100.0 * e.top1,
+                    e.samples,
+                    100.0 * e.random_expected
+                );
+            }
         }
         return Ok(());
     }
