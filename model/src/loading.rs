@@ -81,7 +81,18 @@ impl Molmo {
                 });
             }
         }
-        let tensors = g.load(format.dtype, device)?;
+        let mut tensors = g.load(format.dtype, device)?;
+        // A block-quantized token embedding (`quantize --embedding`) is read as a dense table.
+        if let Some(q) = tensors.blocks.remove(TOKEN_EMBEDDING) {
+            let t = q
+                .dequantize(device)
+                .and_then(|t| t.to_dtype(format.dtype))
+                .map_err(|source| WeightsError::Tensor {
+                    name: TOKEN_EMBEDDING.into(),
+                    source,
+                })?;
+            tensors.dense.insert(TOKEN_EMBEDDING.into(), t);
+        }
         let blocks = Arc::new(tensors.blocks);
         let vb = candle_nn::VarBuilder::from_tensors(tensors.dense, format.dtype, device);
         let weights = DecoderWeights::Stored {
@@ -99,7 +110,7 @@ impl Molmo {
             return Err(WeightsError::BadGguf {
                 path: path.to_path_buf(),
                 reason: format!(
-                    "tensor {extra} is block-quantized ({:?}), but only decoder matrices may be",
+                    "tensor {extra} is block-quantized ({:?}), but only decoder matrices and the token embedding may be",
                     g.block_type(extra)
                 ),
             }
@@ -109,16 +120,24 @@ impl Molmo {
     }
 }
 
+/// The token embedding table, which `quantize_dir(.., embedding = true, ..)` stores
+/// block-quantized (for a small model, whose size is mostly its 152k-row vocabulary); it is
+/// dequantized when the file loads, so it costs its float size in memory, not on disk.
+pub const TOKEN_EMBEDDING: &str = "model.transformer.wte.embedding";
+
 /// Writes a quantized copy of the dense model in `dir` as the GGUF file `out` (atomically), one
 /// tensor at a time: each is read, converted, written and dropped before the next, so memory
 /// holds one tensor, not the model. Decoder matrices take `q`'s block formats (the rule the
 /// decoder applies when it quantizes while loading), the other tensors keep their stored float
-/// dtype. `progress(done, total)` after each tensor; returns the tensor count per block type.
+/// dtype; with `embedding`, the token embedding ([`TOKEN_EMBEDDING`]) too, in the block format
+/// of a decoder matrix of its width. `progress(done, total)` after each tensor; returns the
+/// tensor count per block type.
 pub fn quantize_dir(
     dir: &Path,
     q: Quantization,
     out: &Path,
     metadata: &[(&str, String)],
+    embedding: bool,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<BTreeMap<String, usize>> {
     let cfg = Config::from_file(dir.join("config.json"))?;
@@ -127,7 +146,18 @@ pub fn quantize_dir(
     ckpt.validate(&expected)?;
     let recorder = ShapeRecorder::new();
     let tree = Molmo::new(&cfg, recorder.var_builder(DType::F32, &Device::Cpu))?;
-    let plan: HashMap<&str, GgmlDType> = tree.projections().filter_map(|p| p.planned(q)).collect();
+    let mut plan: HashMap<&str, GgmlDType> =
+        tree.projections().filter_map(|p| p.planned(q)).collect();
+    if embedding {
+        let width = expected
+            .iter()
+            .find(|s| s.name == TOKEN_EMBEDDING)
+            .and_then(|s| s.shape.last().copied())
+            .unwrap_or(0);
+        if let Some(t) = q.block_type(width, false) {
+            plan.insert(TOKEN_EMBEDDING, t);
+        }
+    }
     let entries: Vec<GgufEntry> = expected
         .iter()
         .map(|spec| GgufEntry {

@@ -32,6 +32,7 @@
 
 use std::collections::HashMap;
 
+use candle_core::quantized::GgmlDType;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, Quantization, WeightFormat};
 use graspmolmo_tests::{
@@ -396,6 +397,7 @@ fn streamed_quantize_writes_the_blocks_of_quantize_on_load() {
             q,
             &path,
             &meta,
+            false,
             |_, _| calls += 1,
         )
         .unwrap();
@@ -447,6 +449,94 @@ fn streamed_quantize_writes_the_blocks_of_quantize_on_load() {
             f32s(&logits(&on_load)),
             "{q}: logits of the file against quantize-on-load"
         );
+
+        // `--embedding` stores the table in a decoder matrix's block format of its width; a
+        // table whose rows do not fill blocks (the public set is 24 wide) stays dense.
+        let emb_path = dir.join(format!("{q}-embedding.gguf"));
+        graspmolmo_model::loading::quantize_dir(
+            &fixture("molmo-tiny"),
+            q,
+            &emb_path,
+            &meta,
+            true,
+            |_, _| {},
+        )
+        .unwrap();
+        let g = GgufCheckpoint::open(&emb_path).unwrap();
+        let block = g.block_type(graspmolmo_model::loading::TOKEN_EMBEDDING);
+        let width = on_load.config().hidden_size;
+        match q.block_type(width, false) {
+            Some(t) => assert_eq!(block, Some(t), "{q}: {width} wide"),
+            None => assert!(
+                matches!(
+                    block,
+                    Some(GgmlDType::F32 | GgmlDType::F16 | GgmlDType::BF16)
+                ),
+                "{q}: {width} wide, {block:?}"
+            ),
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `quantize --embedding` on a model whose rows fill blocks (32 wide, random weights): the token
+/// embedding is stored in the decoder's block format and loads as that table dequantized.
+#[test]
+fn quantize_embedding_stores_the_table_in_blocks_and_loads_it_dequantized() {
+    let dir = tempfile::tempdir().unwrap();
+    let dense = dir.path().join("dense");
+    std::fs::create_dir_all(&dense).unwrap();
+    let mut cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(fixture("molmo-tiny").join("config.json")).unwrap())
+            .unwrap();
+    cfg["hidden_size"] = 32.into();
+    cfg["embedding_size"] = 256.into();
+    cfg["vocab_size"] = 256.into();
+    std::fs::write(dense.join("config.json"), cfg.to_string()).unwrap();
+    let config = graspmolmo_model::Config::from_file(dense.join("config.json")).unwrap();
+    let specs = graspmolmo_model::loading::expected_tensors(&config).unwrap();
+    let tensors: HashMap<String, Tensor> = specs
+        .iter()
+        .map(|s| {
+            let t = Tensor::randn(0f32, 0.5, s.shape.clone(), &Device::Cpu).unwrap();
+            (s.name.clone(), t)
+        })
+        .collect();
+    candle_core::safetensors::save(&tensors, dense.join("model.safetensors")).unwrap();
+    let emb = graspmolmo_model::loading::TOKEN_EMBEDDING;
+    for q in [Quantization::Q8, Quantization::Q4] {
+        let folder = dir.path().join(q.name());
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::copy(dense.join("config.json"), folder.join("config.json")).unwrap();
+        let path = folder.join("model.gguf");
+        let meta = [(
+            graspmolmo_weights::gguf::QUANTIZATION_KEY,
+            q.name().to_string(),
+        )];
+        graspmolmo_model::loading::quantize_dir(&dense, q, &path, &meta, true, |_, _| {}).unwrap();
+        let g = graspmolmo_weights::gguf::GgufCheckpoint::open(&path).unwrap();
+        assert_eq!(g.block_type(emb), q.block_type(32, false), "{q}");
+        let stored = g.load(DType::F32, &Device::Cpu).unwrap();
+        let table = stored.blocks[emb].dequantize(&Device::Cpu).unwrap();
+        let m = Molmo::from_dir(&folder, DType::F32, &Device::Cpu).unwrap();
+        let ids = [0u32, 1, 7, 255];
+        let got = m.embed(&[ids.to_vec()]).unwrap().squeeze(0).unwrap();
+        let want = table
+            .index_select(&Tensor::new(&ids, &Device::Cpu).unwrap(), 0)
+            .unwrap();
+        assert_eq!(f32s(&got), f32s(&want), "{q}: embedding rows");
+        // Within the block format's error of the dense table.
+        let dense_rows = tensors[emb]
+            .index_select(&Tensor::new(&ids, &Device::Cpu).unwrap(), 0)
+            .unwrap();
+        let err = (got - dense_rows)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(err > 0.0 && err < 0.25, "{q}: max error {err}");
+    }
 }

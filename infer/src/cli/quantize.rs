@@ -32,6 +32,11 @@ pub struct QuantizeCmd {
     /// the LM head at Q8_0.
     #[arg(long, value_enum)]
     to: QuantArg,
+    /// Also store the token embedding block-quantized (dequantized when the model loads): for
+    /// small models, whose file is mostly the 152k-row vocabulary (the shipped mini model).
+    /// Off by default: quantizing while loading (`--dtype q8`) keeps the embedding exact.
+    #[arg(long)]
+    embedding: bool,
     /// The folder to write (must not exist); written beside it first, then renamed.
     #[arg(long)]
     out: PathBuf,
@@ -125,6 +130,7 @@ impl QuantizeCmd {
                 q,
                 &tmp.join(QUANTIZED_FILE),
                 &metadata,
+                self.embedding,
                 |done, total| {
                     bar.set_length(total as u64);
                     bar.set_position(done as u64);
