@@ -400,14 +400,7 @@ fn write_model_streams_every_tensor_in_the_requested_dtype() {
                     &Device::Cpu,
                 )
                 .unwrap();
-            let diff = (got.to_dtype(DType::F32).unwrap() - want.to_dtype(DType::F32).unwrap())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = graspmolmo_tests::max_abs_diff(got, &want);
             assert_eq!(diff, 0.0, "{} differs from the synthetic values", spec.name);
         }
         graspmolmo_model::Molmo::from_dir(out.path(), DType::F32, &Device::Cpu)

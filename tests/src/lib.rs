@@ -129,6 +129,16 @@ pub fn f32s(t: &candle_core::Tensor) -> Vec<f32> {
         .unwrap_or_else(|e| panic!("tensor to f32: {e}"))
 }
 
+/// The largest absolute difference of two tensors of one shape, compared in f32.
+pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    let f = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32);
+    f(a).and_then(|a| f(b).and_then(|b| a - b))
+        .and_then(|d| d.abs())
+        .and_then(|d| d.max_all())
+        .and_then(|d| d.to_scalar::<f32>())
+        .unwrap_or_else(|e| panic!("tensor difference: {e}"))
+}
+
 /// A tensor flattened to i64.
 pub fn i64s(t: &candle_core::Tensor) -> Vec<i64> {
     t.to_dtype(candle_core::DType::I64)

@@ -529,14 +529,7 @@ fn quantize_embedding_stores_the_table_in_blocks_and_loads_it_dequantized() {
         let dense_rows = tensors[emb]
             .index_select(&Tensor::new(&ids, &Device::Cpu).unwrap(), 0)
             .unwrap();
-        let err = (got - dense_rows)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err = graspmolmo_tests::max_abs_diff(&got, &dense_rows);
         assert!(err > 0.0 && err < 0.25, "{q}: max error {err}");
     }
 }

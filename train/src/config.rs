@@ -181,6 +181,22 @@ pub struct SourceConfig {
     pub all_positives: bool,
 }
 
+impl SourceConfig {
+    /// A prism source's `target` (default `cot`); an unknown name is an error naming the source.
+    pub fn prism_target(&self) -> Result<graspmolmo_data::datasets::prism::PrismTarget> {
+        use graspmolmo_data::datasets::prism::PrismTarget;
+        match self.target.as_deref() {
+            None => Ok(PrismTarget::Cot),
+            Some(t) => PrismTarget::parse(t).ok_or_else(|| {
+                TrainError::Config(format!(
+                    "data source {:?}: target {t:?} is not cot, point or object",
+                    self.name
+                ))
+            }),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimConfig {
@@ -433,13 +449,8 @@ impl RunConfig {
                             if s.kind == "prism" { "train or test" } else { "t, o or i" }
                         ));
                     }
-                    if let Some(t) = &s.target {
-                        if graspmolmo_data::datasets::prism::PrismTarget::parse(t).is_none() {
-                            return bad(format!(
-                                "data source {:?}: target {t:?} is not cot, point or object",
-                                s.name
-                            ));
-                        }
+                    if s.kind == "prism" {
+                        s.prism_target()?;
                     }
                 }
                 "synthetic-pointing" => {

@@ -23,7 +23,7 @@ use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::trainer::{StepReport, TrainModel};
 use crate::{Result, TrainError};
 use graspmolmo_data::datasets::pixmo::PixmoKind;
-use graspmolmo_data::datasets::prism::{PrismTarget, Split};
+use graspmolmo_data::datasets::prism::Split;
 
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, Serialize)]
@@ -86,16 +86,7 @@ pub fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
                     if s.kind == "prism" {
                         let split = Split::parse(s.split.as_deref().unwrap_or("train"))
                             .ok_or_else(|| TrainError::Config(format!("{}: bad split", s.name)))?;
-                        let target = match s.target.as_deref() {
-                            None => PrismTarget::Cot,
-                            Some(t) => PrismTarget::parse(t).ok_or_else(|| {
-                                TrainError::Config(format!(
-                                    "{}: target {t:?} is not cot, point or object",
-                                    s.name
-                                ))
-                            })?,
-                        };
-                        Box::new(PrismSource::open(&s.name, p, split, target)?)
+                        Box::new(PrismSource::open(&s.name, p, split, s.prism_target()?)?)
                     } else {
                         Box::new(TaskGraspSource::open(
                             &s.name,
