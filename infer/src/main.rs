@@ -123,8 +123,16 @@ fn run(command: Command) -> anyhow::Result<u8> {
 
 fn main() -> ExitCode {
     graspmolmo_model::keep_freed_memory();
+    // Before any thread starts: it sets an environment variable (see its doc).
+    let quieted = graspmolmo_data::datagen::render::quiet_headless_vulkan();
     let cli = Cli::parse();
     init_logging(cli.verbose);
+    if quieted {
+        tracing::info!(
+            "no display (WAYLAND_DISPLAY, DISPLAY unset): NODEVICE_SELECT=1 turns off Mesa's \
+             display-GPU selection layer for the renderer"
+        );
+    }
     match run(cli.command).context("graspmolmo failed") {
         Ok(code) => ExitCode::from(code),
         Err(e) => {

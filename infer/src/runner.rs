@@ -31,6 +31,10 @@ pub struct GenerateOutput {
     pub prefill: Duration,
     #[serde(skip)]
     pub decode: Duration,
+    /// The logits each token was chosen from, with `GenerationConfig::record_logits`
+    /// (see `graspmolmo_model::Generation::logits`; not serialized).
+    #[serde(skip)]
+    pub logits: Vec<Vec<f32>>,
 }
 
 /// A loaded model and the tokenizer/processor of its directory.
@@ -137,6 +141,7 @@ impl MolmoRunner {
             points,
             prefill: gen.prefill,
             decode: gen.decode,
+            logits: gen.logits,
         })
     }
 }

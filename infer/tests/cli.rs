@@ -48,6 +48,8 @@ fn generate_prints_the_reference_greedy_tokens() {
         .iter()
         .map(|v| v.as_u64().unwrap())
         .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let logits_file = dir.path().join("logits.safetensors");
     let out = bin()
         .args(["generate", "--model"])
         .arg(fixture("molmo-tiny"))
@@ -59,7 +61,9 @@ fn generate_prints_the_reference_greedy_tokens() {
             "--max-new-tokens",
             &want.len().to_string(),
             "--json",
+            "--logits",
         ])
+        .arg(&logits_file)
         .output()
         .unwrap();
     assert!(
@@ -76,6 +80,27 @@ fn generate_prints_the_reference_greedy_tokens() {
         .collect();
     assert_eq!(got, want);
     assert!(json["text"].is_string() && json["points"].is_array());
+
+    // --logits: one row per new token, row 0 the reference's logits at the prompt's last position.
+    let written = candle_core::safetensors::load(&logits_file, &Device::Cpu).unwrap();
+    let ids: Vec<u32> = written["token_ids"].to_vec1().unwrap();
+    assert_eq!(ids.iter().map(|&i| i as u64).collect::<Vec<_>>(), want);
+    let logits = &written["logits"];
+    assert_eq!(logits.dims(), &[want.len(), 152064]);
+    let refs = graspmolmo_tests::load_safetensors("molmo-tiny/image_prompt_outputs.safetensors");
+    let positions: Vec<i64> = refs["logits_positions"].to_vec1().unwrap();
+    let n_prompt = refs["input_ids"].dim(0).unwrap() as i64;
+    let last = positions.iter().position(|&p| p == n_prompt - 1).unwrap();
+    graspmolmo_tests::assert_close(
+        "--logits row 0",
+        &logits.get(0).unwrap().to_vec1::<f32>().unwrap(),
+        &refs["logits_at_positions"]
+            .get(last)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        1e-4,
+    );
 }
 
 #[test]

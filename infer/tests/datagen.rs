@@ -26,14 +26,25 @@ fn run_ok(c: &mut Command) -> std::process::Output {
     o
 }
 
+/// Runs as on a headless machine (no display variables), where Mesa's device-select layer
+/// would print `error: XDG_RUNTIME_DIR is invalid ...` unless `quiet_headless_vulkan` ran.
 fn datagen(out: &Path) -> serde_json::Value {
     let o = run_ok(
         bin()
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("WAYLAND_DISPLAY")
+            .env_remove("DISPLAY")
+            .env_remove("NODEVICE_SELECT")
             .args([
                 "datagen", "--assets", "builtin", "--scenes", "20", "--seed", "3", "--jobs", "2",
                 "--width", "320", "--height", "240", "--json", "--out",
             ])
             .arg(out),
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR") && !stderr.contains("error"),
+        "a successful datagen printed an error:\n{stderr}"
     );
     serde_json::from_slice(&o.stdout).unwrap()
 }

@@ -27,6 +27,9 @@ pub struct GenerationConfig {
     pub max_new_tokens: usize,
     pub sampling: Sampling,
     pub stop_tokens: Vec<u32>,
+    /// Keep the logits that chose each new token in [`Generation::logits`] (a vocabulary of f32
+    /// per token: 0.6 MB for Molmo's 152,064; for comparing with another implementation).
+    pub record_logits: bool,
 }
 
 impl Default for GenerationConfig {
@@ -36,6 +39,7 @@ impl Default for GenerationConfig {
             max_new_tokens: 256,
             sampling: Sampling::Greedy,
             stop_tokens: vec![EOS_TOKEN],
+            record_logits: false,
         }
     }
 }
@@ -55,6 +59,10 @@ pub struct Generation {
     pub stop: StopReason,
     pub prefill: Duration,
     pub decode: Duration,
+    /// With [`GenerationConfig::record_logits`], row `i` holds the logits `tokens[i]` was chosen
+    /// from: row 0 those of the prompt's last position, row `i` those after `tokens[i - 1]`
+    /// (before temperature). Empty otherwise.
+    pub logits: Vec<Vec<f32>>,
 }
 
 /// Index of the first maximum; NaN never wins.
@@ -154,17 +162,20 @@ impl Molmo {
         };
         let mut cache = self.new_cache();
         let mut tokens = Vec::new();
-        let done = |tokens: Vec<u32>, stop, prefill, decode| {
+        let mut recorded = Vec::new();
+        let done = |tokens: Vec<u32>, logits, stop, prefill, decode| {
             Ok(Generation {
                 tokens,
                 stop,
                 prefill,
                 decode,
+                logits,
             })
         };
         if cfg.max_new_tokens == 0 {
             return done(
                 tokens,
+                recorded,
                 StopReason::MaxNewTokens,
                 Duration::ZERO,
                 Duration::ZERO,
@@ -186,11 +197,26 @@ impl Molmo {
                 } => sample_top_p(&row, temperature, top_p, &mut rng),
             };
             tokens.push(next);
+            if cfg.record_logits {
+                recorded.push(row);
+            }
             if cfg.stop_tokens.contains(&next) {
-                return done(tokens, StopReason::StopToken, prefill, t.elapsed());
+                return done(
+                    tokens,
+                    recorded,
+                    StopReason::StopToken,
+                    prefill,
+                    t.elapsed(),
+                );
             }
             if tokens.len() >= cfg.max_new_tokens {
-                return done(tokens, StopReason::MaxNewTokens, prefill, t.elapsed());
+                return done(
+                    tokens,
+                    recorded,
+                    StopReason::MaxNewTokens,
+                    prefill,
+                    t.elapsed(),
+                );
             }
             if cancelled() {
                 return Err(ModelError::Cancelled {

@@ -162,6 +162,43 @@ fn image_prompt_matches_reference() {
     let gen = model.generate(&ids, Some(&encoded), &cfg).unwrap();
     assert_eq!(gen.tokens, want, "greedy tokens");
     assert_eq!(model.vision_encodings(), 1);
+    assert!(
+        gen.logits.is_empty(),
+        "logits recorded without record_logits"
+    );
+
+    // The recorded logits (`generate --logits`): row 0 is the prompt's last position, each row
+    // chose its token, with the reference's top-2 margin at every step.
+    let cfg = GenerationConfig {
+        record_logits: true,
+        ..cfg
+    };
+    let gen = model.generate(&ids, Some(&encoded), &cfg).unwrap();
+    assert_eq!(gen.tokens, want, "greedy tokens with recorded logits");
+    assert_eq!(gen.logits.len(), want.len());
+    let positions = i64s(&refs["logits_positions"]);
+    let last = positions
+        .iter()
+        .position(|&p| p as usize == ids.len() - 1)
+        .expect("the fixture stores the logits of the prompt's last position");
+    assert_close(
+        "recorded logits of the prompt's last position",
+        &gen.logits[0],
+        &f32s(&refs["logits_at_positions"].i(last).unwrap()),
+        TOL,
+    );
+    let margins = f32s(&refs["greedy_margins"]);
+    for (i, row) in gen.logits.iter().enumerate() {
+        assert_eq!(argmax(row), want[i], "recorded row {i} chose its token");
+        let mut top = row.clone();
+        top.sort_by(|a, b| b.total_cmp(a));
+        let margin = top[0] - top[1];
+        assert!(
+            (margin - margins[i]).abs() <= TOL * margins[i].abs().max(1.0),
+            "step {i}: top-2 margin {margin} against the reference's {}",
+            margins[i]
+        );
+    }
 }
 
 #[test]

@@ -248,6 +248,23 @@ const ID: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 const DEPTH_OUT: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
 const DEPTH_TEST: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
+/// Keeps the Vulkan loader's display probing quiet on a headless machine. Mesa's implicit
+/// `VK_LAYER_MESA_device_select` layer asks Wayland and X for the display's GPU and, with no
+/// display, prints `error: XDG_RUNTIME_DIR is invalid or not set in the environment.` to stderr
+/// (twice per instance) before a successful render, which reads as a failure. With neither
+/// `WAYLAND_DISPLAY` nor `DISPLAY` set there is no display GPU to prefer, so this sets the
+/// layer's documented off switch, `NODEVICE_SELECT=1`, unless the user set it. Call it at the
+/// start of `main`, before any thread starts (it changes the process environment). Returns
+/// whether it did, for a `-v` log line.
+pub fn quiet_headless_vulkan() -> bool {
+    let set = |k: &str| std::env::var_os(k).is_some_and(|v| !v.is_empty());
+    if set("NODEVICE_SELECT") || set("WAYLAND_DISPLAY") || set("DISPLAY") {
+        return false;
+    }
+    std::env::set_var("NODEVICE_SELECT", "1");
+    true
+}
+
 impl Renderer {
     /// A renderer of `width x height` on the first Vulkan adapter.
     pub fn new(width: u32, height: u32) -> Result<Self> {
@@ -271,6 +288,12 @@ impl Renderer {
             ))
         })?;
         let info = adapter.get_info();
+        tracing::info!(
+            adapter = %info.name,
+            device_type = ?info.device_type,
+            driver = %info.driver,
+            "renderer: the first Vulkan adapter (high-performance preference)"
+        );
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("graspmolmo-datagen"),
             required_features: wgpu::Features::empty(),

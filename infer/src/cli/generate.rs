@@ -1,8 +1,10 @@
 //! `graspmolmo generate`: Molmo's answer to a prompt, about an image or text-only.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use graspmolmo_infer::MolmoRunner;
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use graspmolmo_infer::{GenerateOutput, MolmoRunner};
 use graspmolmo_model::{GenerationConfig, Sampling};
 
 use super::{open_image, DtypeArg};
@@ -34,6 +36,12 @@ pub struct GenerateCmd {
     /// Print one JSON object {"token_ids", "text", "points"}.
     #[arg(long)]
     json: bool,
+    /// Also write the logits each new token was chosen from to this safetensors file:
+    /// `logits` (f32, [new tokens, vocabulary]; row 0 is the prompt's last position, row i the
+    /// position after new token i - 1) and `token_ids` (u32, [new tokens]), for comparing with
+    /// another implementation. Written atomically; 0.6 MB per token for Molmo's vocabulary.
+    #[arg(long, value_name = "FILE")]
+    logits: Option<PathBuf>,
 }
 
 impl GenerateCmd {
@@ -52,9 +60,13 @@ impl GenerateCmd {
         let cfg = GenerationConfig {
             max_new_tokens: self.max_new_tokens,
             sampling,
+            record_logits: self.logits.is_some(),
             ..Default::default()
         };
         let out = runner.generate(image.as_ref(), &self.prompt, &cfg)?;
+        if let Some(path) = &self.logits {
+            write_logits(path, &out)?;
+        }
         if self.json {
             println!("{}", serde_json::to_string(&out)?);
         } else {
@@ -62,4 +74,18 @@ impl GenerateCmd {
         }
         Ok(0)
     }
+}
+
+/// `out`'s recorded logits and token ids as safetensors at `path` (atomically).
+fn write_logits(path: &Path, out: &GenerateOutput) -> anyhow::Result<()> {
+    let rows = out.logits.len();
+    let vocab = out.logits.first().map_or(0, Vec::len);
+    let flat: Vec<f32> = out.logits.concat();
+    let logits = Tensor::from_vec(flat, (rows, vocab), &Device::Cpu)?;
+    let ids = Tensor::from_slice(&out.token_ids, out.token_ids.len(), &Device::Cpu)?;
+    let bytes = safetensors::serialize([("logits", &logits), ("token_ids", &ids)], None)
+        .with_context(|| format!("serializing the logits for {}", path.display()))?;
+    graspmolmo_weights::fsutil::write_atomic(path, &bytes)
+        .with_context(|| format!("writing the logits to {}", path.display()))?;
+    Ok(())
 }
