@@ -553,7 +553,7 @@ pub enum PrismTarget {
     /// "point to the object" (no task): "The mug is here." and the point, the category in
     /// lower case. For views of one object (`datagen --objects 1-1`), where the answer's
     /// category comes from the image: a curriculum's first stage, which keeps the image's
-    /// variation alive in a model trained from random weights (see the README's learning check).
+    /// variation alive in a model trained from random weights (see docs/training.md, the learning check).
     Object,
 }
 

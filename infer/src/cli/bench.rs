@@ -244,7 +244,7 @@ impl BenchCommand {
     }
 }
 
-/// `bench model`: each stage alone, as the README's side-by-side table puts them.
+/// `bench model`: each stage alone, as the side-by-side table of docs/benchmarks.md puts them.
 #[allow(clippy::too_many_arguments)]
 fn bench_model(
     tokenizer: &Path,

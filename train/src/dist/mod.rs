@@ -273,7 +273,7 @@ fn nccl_collective(launch: &Launch, device: &candle_core::Device) -> Result<Box<
 fn nccl_collective(launch: &Launch, _: &candle_core::Device) -> Result<Box<dyn Collective>> {
     Err(TrainError::Distributed(format!(
         "{launch}: GPU runs of several processes go over NCCL; this graspmolmo-train was built \
-         without it: rebuild with `--features nccl` (see README, GPU builds)"
+         without it: rebuild with `--features nccl` (see docs/gpu.md)"
     )))
 }
 
