@@ -206,6 +206,30 @@ impl DepthImage {
 }
 
 impl PointCloud {
+    /// Which points of this depth cloud lie on `mask` (an image of the depth image's size,
+    /// non-zero = object), one flag per point from its pixel; `None` when `mask` is not
+    /// `depth_size` (width, height) and so cannot be read per point.
+    pub fn points_on_mask(
+        &self,
+        mask: &crate::RgbImage,
+        depth_size: (usize, usize),
+    ) -> Option<Vec<bool>> {
+        if (mask.width, mask.height) != depth_size {
+            return None;
+        }
+        Some(
+            self.pixels
+                .iter()
+                .map(|&[u, v]| {
+                    let i = (v as usize * mask.width + u as usize) * 3;
+                    mask.data
+                        .get(i..i + 3)
+                        .is_some_and(|px| px.iter().any(|&c| c > 0))
+                })
+                .collect(),
+        )
+    }
+
     /// The cloud with every coordinate rounded to f32, as the reference's `get_grasp_points`
     /// casts it (`.float()`) before matching: grasp points taken from it equal the reference's
     /// to the last bit.
@@ -241,5 +265,44 @@ impl PointCloud {
 
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn points_on_mask_reads_each_point_at_its_pixel() {
+        // 4x3 depth with two holes (no return): the cloud has 10 points.
+        let mut data = vec![0.5f32; 12];
+        data[1] = 0.0;
+        data[6] = 0.0;
+        let depth = DepthImage {
+            width: 4,
+            height: 3,
+            data,
+        };
+        let k = Intrinsics::new(100.0, 100.0, 2.0, 1.5).unwrap();
+        let cloud = depth.to_cloud(&k);
+        assert_eq!(cloud.pixels.len(), 10);
+        let mut mask = crate::RgbImage {
+            width: 4,
+            height: 3,
+            data: vec![0; 36],
+        };
+        for (u, v) in [(2usize, 0usize), (3, 2), (2, 1)] {
+            // (2, 1) is a hole: no point reads it.
+            mask.data[(v * 4 + u) * 3 + 1] = 7;
+        }
+        let on = cloud.points_on_mask(&mask, (4, 3)).unwrap();
+        let want: Vec<bool> = cloud
+            .pixels
+            .iter()
+            .map(|&[u, v]| matches!((u, v), (2, 0) | (3, 2)))
+            .collect();
+        assert_eq!(on, want);
+        assert_eq!(on.iter().filter(|&&b| b).count(), 2);
+        assert_eq!(cloud.points_on_mask(&mask, (3, 4)), None);
     }
 }

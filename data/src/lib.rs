@@ -3,7 +3,8 @@
 //! token layout), the point syntax of Molmo/GraspMolmo answers, scene geometry and grasp points,
 //! the readers of the released datasets (PRISM, TaskGrasp-Image, PixMo), and PRISM data
 //! generation (`datagen`: assets, scenes, rendering, observation files, task matching), and
-//! drawing on images (`raster`) with the charts made of it (`chart`).
+//! drawing on images (`raster`) with the charts made of it (`chart`), and the binaries' logging
+//! setup (`logging`).
 
 pub mod chart;
 pub mod cloud;
@@ -16,6 +17,7 @@ pub mod geometry;
 pub mod grasp_points;
 pub mod hand;
 pub mod image;
+pub mod logging;
 pub mod npy;
 pub mod points;
 pub mod preprocess;

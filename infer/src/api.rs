@@ -547,25 +547,16 @@ impl ProposeRequest {
             None => None,
             Some(b) => {
                 let img = RgbImage::decode(&b.0).map_err(|e| field_error("mask", e))?;
-                if (img.width, img.height) != (depth.width, depth.height) {
-                    return Err(field_error(
+                let on_mask = cloud.points_on_mask(&img, (depth.width, depth.height));
+                Some(on_mask.ok_or_else(|| {
+                    field_error(
                         "mask",
                         format!(
                             "{}x{}, the depth image {}x{}",
                             img.width, img.height, depth.width, depth.height
                         ),
-                    ));
-                }
-                Some(
-                    cloud
-                        .pixels
-                        .iter()
-                        .map(|&[u, v]| {
-                            let i = (v as usize * img.width + u as usize) * 3;
-                            img.data[i..i + 3].iter().any(|&c| c > 0)
-                        })
-                        .collect(),
-                )
+                    )
+                })?)
             }
         };
         Ok(DecodedPropose {

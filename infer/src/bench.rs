@@ -10,14 +10,6 @@ use graspmolmo_weights::SyntheticBackend;
 
 use crate::{inputs, Result};
 
-/// The mid-size decoder of the benchmark (Qwen2-0.5B-like widths) on the full CLIP ViT-L/14-336.
-pub const MID_CONFIG: &str = r#"{
-  "hidden_size": 896, "num_attention_heads": 14, "num_key_value_heads": 2, "num_hidden_layers": 24,
-  "intermediate_size": 9728, "vocab_size": 152064, "embedding_size": 152064,
-  "max_position_embeddings": 4096, "rope_theta": 1000000.0, "layer_norm_eps": 1e-6, "qkv_bias": true,
-  "layer_norm_type": "rms"
-}"#;
-
 /// A model with seeded synthetic weights for `cfg`, its decoder quantized if `format` says so.
 pub fn synthetic_model(
     cfg: &Config,
@@ -33,14 +25,6 @@ pub fn synthetic_model(
         SyntheticBackend::new(7, 0.02).var_builder(format.dtype, device),
         &w,
     )?)
-}
-
-/// Peak resident set size of this process (VmHWM), in bytes, where /proc exposes it.
-pub fn peak_rss_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 pub fn median(v: &[f64]) -> f64 {
@@ -134,7 +118,7 @@ pub fn bench_model(
             "bench run"
         );
     }
-    out.peak_rss_bytes = peak_rss_bytes();
+    out.peak_rss_bytes = graspmolmo_model::peak_rss_bytes();
     Ok(out)
 }
 

@@ -87,20 +87,6 @@ enum Command {
     Eval(cli::eval::EvalCommand),
 }
 
-fn init_logging(verbose: u8) {
-    let default = match verbose {
-        0 => "warn",
-        1 => "info",
-        _ => "debug",
-    };
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
-}
-
 fn run(command: Command) -> anyhow::Result<u8> {
     match command {
         Command::Generate(c) => c.run(),
@@ -126,7 +112,7 @@ fn main() -> ExitCode {
     // Before any thread starts: it sets an environment variable (see its doc).
     let quieted = graspmolmo_data::datagen::render::quiet_headless_vulkan();
     let cli = Cli::parse();
-    init_logging(cli.verbose);
+    graspmolmo_data::logging::init_logging(cli.verbose);
     if quieted {
         tracing::info!(
             "no display (WAYLAND_DISPLAY, DISPLAY unset): NODEVICE_SELECT=1 turns off Mesa's \

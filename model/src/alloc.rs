@@ -1,4 +1,5 @@
-//! The allocator setting the binaries use (the fused CPU kernels live in `ops`).
+//! The allocator setting the binaries use, and the process's peak memory (the fused CPU kernels
+//! live in `ops`).
 
 /// Keeps freed memory mapped for reuse when the binary's global allocator is mimalloc: without
 /// it, the large intermediates of every layer go back to the OS and are faulted in (zeroed) again
@@ -25,4 +26,12 @@ pub fn purge_freed_memory_after(delay_ms: i64) {
 pub fn collect_freed_memory() {
     // SAFETY: mi_collect only walks the allocator's own free lists.
     unsafe { libmimalloc_sys::mi_collect(true) };
+}
+
+/// Peak resident set size of this process (VmHWM), in bytes, where /proc exposes it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }

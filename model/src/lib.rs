@@ -20,12 +20,14 @@ pub mod point_ops;
 pub mod quantized;
 mod simd;
 
-pub use alloc::{collect_freed_memory, keep_freed_memory, purge_freed_memory_after};
+pub use alloc::{
+    collect_freed_memory, keep_freed_memory, peak_rss_bytes, purge_freed_memory_after,
+};
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
 pub use dense::{bf16_kernels, Bf16Kernels};
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
-pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig};
+pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig, MID_CONFIG};
 pub use ops::AutogradScope;
 pub use quantized::{DecoderWeights, Quantization, WeightFormat};
 

@@ -125,6 +125,15 @@ fn default_additional_vocab() -> usize {
     128
 }
 
+/// A `config.json` of a mid-size Molmo, the benchmarks' model: a decoder of Qwen2-0.5B-like
+/// widths on the full CLIP ViT-L/14-336.
+pub const MID_CONFIG: &str = r#"{
+  "hidden_size": 896, "num_attention_heads": 14, "num_key_value_heads": 2, "num_hidden_layers": 24,
+  "intermediate_size": 9728, "vocab_size": 152064, "embedding_size": 152064,
+  "max_position_embeddings": 4096, "rope_theta": 1000000.0, "layer_norm_eps": 1e-6, "qkv_bias": true,
+  "layer_norm_type": "rms"
+}"#;
+
 /// The Hugging Face `config.json` of a Molmo checkpoint (`model_type = "molmo"`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Config {

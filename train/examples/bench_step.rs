@@ -54,7 +54,7 @@ fn main() -> anyhow::Result<()> {
     let ex = tokenize_with(&processor, &example, 0, false, &device)?;
     let mid_dir = tempfile::tempdir()?;
     let mid_cfg = mid_dir.path().join("config.json");
-    std::fs::write(&mid_cfg, graspmolmo_infer::bench::MID_CONFIG)?;
+    std::fs::write(&mid_cfg, graspmolmo_model::MID_CONFIG)?;
     let mut configs = vec![];
     if which != "mid" {
         configs.push(("tiny", tiny.join("config.json")));
@@ -71,7 +71,7 @@ fn main() -> anyhow::Result<()> {
         if recompute {
             model.recompute = graspmolmo_train::recompute::Recompute::all();
         }
-        if let Some(b) = graspmolmo_infer::bench::peak_rss_bytes() {
+        if let Some(b) = graspmolmo_model::peak_rss_bytes() {
             eprintln!(
                 "{name}: peak RSS after building the model {:.2} GiB",
                 b as f64 / (1u64 << 30) as f64
@@ -112,7 +112,7 @@ fn main() -> anyhow::Result<()> {
         }
         times.sort_by(f64::total_cmp);
         let med = times[times.len() / 2];
-        let rss = graspmolmo_infer::bench::peak_rss_bytes().map_or("-".into(), |b| {
+        let rss = graspmolmo_model::peak_rss_bytes().map_or("-".into(), |b| {
             format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
         });
         println!(

@@ -1,6 +1,9 @@
 //! `graspmolmo-train inspect`: the first examples of a run's mixture in sampling order (the same
 //! sampler and seed as training), without loading a model: source, prompt, target, image size
-//! and the sha256 of the decoded RGB bytes, to check what a run will see.
+//! and the sha256 of the decoded RGB bytes, to check what a run will see; optionally each
+//! example's image with its target's points drawn on it, to look at.
+
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
@@ -25,10 +28,17 @@ pub struct InspectRow {
     pub rgb_sha256: String,
     /// Why the example could not be loaded (training skips it), if it could not.
     pub error: Option<String>,
+    /// The picture written for it (`inspect --images`): the image with the target's points.
+    pub picture: Option<PathBuf>,
 }
 
-/// The first `count` examples the run's sampler draws.
-pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
+/// The first `count` examples the run's sampler draws; with `pictures`, each loaded example's
+/// image is also written there as `NNNN-<source>.png` with its target's points drawn on it (a
+/// green disc ringed in black each), atomically, the folder created if needed.
+pub fn inspect(cfg: &RunConfig, count: usize, pictures: Option<&Path>) -> Result<Vec<InspectRow>> {
+    if let Some(dir) = pictures {
+        std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
+    }
     use sha2::Digest;
     let sources = build_sources(cfg)?;
     let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
@@ -45,6 +55,14 @@ pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
         out.push(match loaded {
             Ok((img, e)) => {
                 let m = e.messages.first();
+                let picture = match (pictures, m) {
+                    (Some(dir), Some(m)) => {
+                        let path = dir.join(format!("{draw:04}-{}.png", file_safe(src.name())));
+                        write_picture(&img, &m.target, &path)?;
+                        Some(path)
+                    }
+                    _ => None,
+                };
                 InspectRow {
                     draw,
                     source: src.name().to_string(),
@@ -58,6 +76,7 @@ pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
                         .map(|b| format!("{b:02x}"))
                         .collect(),
                     error: None,
+                    picture,
                 }
             }
             Err(e) => InspectRow {
@@ -70,10 +89,45 @@ pub fn inspect(cfg: &RunConfig, count: usize) -> Result<Vec<InspectRow>> {
                 height: 0,
                 rgb_sha256: String::new(),
                 error: Some(e.to_string()),
+                picture: None,
             },
         });
     }
     Ok(out)
+}
+
+fn io_error(path: &Path, source: std::io::Error) -> crate::TrainError {
+    crate::TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// A source name as a file name part (letters, digits, `-`, `_`; anything else `_`).
+fn file_safe(name: &str) -> String {
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// `img` with the points of `target` drawn on it, as a PNG at `path`.
+fn write_picture(img: &graspmolmo_data::RgbImage, target: &str, path: &Path) -> Result<()> {
+    let mut pic = img.clone();
+    let r = (img.width.min(img.height) as f64 / 40.0).max(2.0);
+    for p in graspmolmo_data::points::parse_points(target) {
+        let (x, y) = p.to_pixels(img.width, img.height);
+        graspmolmo_data::raster::disc(&mut pic, x, y, r + 1.0, 0.0, [0, 0, 0]);
+        graspmolmo_data::raster::disc(&mut pic, x, y, r, 0.0, [0, 230, 0]);
+    }
+    let png = pic.encode_png()?;
+    graspmolmo_data::fsutil::write_atomic(path, &png).map_err(|e| io_error(path, e))?;
+    Ok(())
 }
 
 /// One source's configured and realised share of a run's mixture.

@@ -109,6 +109,10 @@ enum Sub {
         /// One JSON object per line.
         #[arg(long)]
         json: bool,
+        /// Also write each example's image with its target's points drawn on it (green discs)
+        /// to this folder, as NNNN-<source>.png, to look at what the run trains on.
+        #[arg(long, value_name = "DIR")]
+        images: Option<PathBuf>,
     },
     /// Download every image a parquet set references (`image_url`, checked against
     /// `image_sha256` when the set has it) into a content-addressed cache: parallel, with
@@ -226,9 +230,14 @@ fn shares(config: &std::path::Path, draws: usize, json: bool) -> anyhow::Result<
     Ok(())
 }
 
-fn inspect(config: &std::path::Path, count: usize, json: bool) -> anyhow::Result<()> {
+fn inspect(
+    config: &std::path::Path,
+    count: usize,
+    images: Option<&std::path::Path>,
+    json: bool,
+) -> anyhow::Result<()> {
     let cfg = RunConfig::from_file(config)?;
-    for row in graspmolmo_train::inspect::inspect(&cfg, count)? {
+    for row in graspmolmo_train::inspect::inspect(&cfg, count, images)? {
         if json {
             println!("{}", serde_json::to_string(&row)?);
             continue;
@@ -243,6 +252,9 @@ fn inspect(config: &std::path::Path, count: usize, json: bool) -> anyhow::Result
                 );
                 println!("  prompt: {}", row.prompt);
                 println!("  target: {}", row.target.replace('\n', "\\n"));
+                if let Some(p) = &row.picture {
+                    println!("  picture: {}", p.display());
+                }
             }
         }
     }
@@ -357,11 +369,12 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         count,
         shares: draws,
         json,
+        images,
     }) = &cli.command
     {
         return match draws {
             Some(n) => shares(config, *n, *json),
-            None => inspect(config, *count, *json),
+            None => inspect(config, *count, images.as_deref(), *json),
         };
     }
     let Some(config) = &cli.config else {
@@ -420,17 +433,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
 fn main() -> ExitCode {
     graspmolmo_model::keep_freed_memory();
     let cli = Cli::parse();
-    let default = match cli.verbose {
-        0 => "warn",
-        1 => "info",
-        _ => "debug",
-    };
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    graspmolmo_data::logging::init_logging(cli.verbose);
     if let Some(sub @ Sub::FetchImages { .. }) = &cli.command {
         return match fetch_images(sub) {
             Ok(code) => ExitCode::from(code),

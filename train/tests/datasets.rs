@@ -272,4 +272,34 @@ max_steps = 1
         );
         assert!(want.contains(&key), "not a generated sample: {r}");
     }
+
+    // --images: each example's picture, its target's point drawn where the target says.
+    let pics = dir.path().join("pictures");
+    let o = bin()
+        .args(["inspect", "--count", "4", "--json", "--images"])
+        .arg(&pics)
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 4);
+    for r in &rows {
+        let path = r["picture"].as_str().expect("a picture per loaded example");
+        let pic = graspmolmo_data::RgbImage::open(Path::new(path)).unwrap();
+        assert_eq!((pic.width, pic.height), (160, 120));
+        let points = graspmolmo_data::points::parse_points(r["target"].as_str().unwrap());
+        assert_eq!(points.len(), 1, "{r}");
+        let (x, y) = points[0].to_pixels(160, 120);
+        let i = (y as usize * 160 + x as usize) * 3;
+        assert_eq!(
+            &pic.data[i..i + 3],
+            &[0, 230, 0],
+            "the point of {r} is not drawn"
+        );
+    }
 }

@@ -260,7 +260,7 @@ fn bench_model(
     let img = open_image(image)?;
     let cfg = match config {
         Some(p) => Config::from_file(p).map_err(InferError::from)?,
-        None => Config::from_json(bench::MID_CONFIG).map_err(InferError::from)?,
+        None => Config::from_json(graspmolmo_model::MID_CONFIG).map_err(InferError::from)?,
     };
     let device = graspmolmo_model::default_device();
     let t = Instant::now();
@@ -336,7 +336,7 @@ fn write_model(
         Some(p) => {
             std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
         }
-        None => bench::MID_CONFIG.to_string(),
+        None => graspmolmo_model::MID_CONFIG.to_string(),
     };
     bench::write_synthetic_model(&cfg, tokenizer, out, format.dtype)?;
     eprintln!("wrote a synthetic model to {}", out.display());
@@ -416,7 +416,7 @@ fn measure_data(root: &Path) -> anyhow::Result<u8> {
         samples: s.samples,
         seconds,
         samples_per_s: s.samples as f64 / seconds,
-        peak_rss_bytes: bench::peak_rss_bytes(),
+        peak_rss_bytes: graspmolmo_model::peak_rss_bytes(),
         correct: s.correct,
     };
     println!("{}", serde_json::to_string(&r)?);

@@ -186,7 +186,7 @@ pub fn run_bench_match(
             warned,
         ));
     }
-    let rss = bench::peak_rss_bytes();
+    let rss = graspmolmo_model::peak_rss_bytes();
     if json {
         let v: Vec<_> = rows
             .iter()

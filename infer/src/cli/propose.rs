@@ -94,28 +94,22 @@ pub fn read_camera_pose(path: &Path) -> anyhow::Result<WorldFromCamera> {
 /// A mask image (non-zero = object) of the depth image's size, per point of a depth cloud.
 pub fn read_mask(path: &Path, depth: &DepthImage, cloud: &PointCloud) -> anyhow::Result<Vec<bool>> {
     let img = graspmolmo_data::RgbImage::open(path).map_err(InferError::from)?;
-    if (img.width, img.height) != (depth.width, depth.height) {
-        return Err(InferError::Argument {
-            what: "mask",
-            why: format!(
-                "{} is {}x{}, the depth image {}x{}",
-                path.display(),
-                img.width,
-                img.height,
-                depth.width,
-                depth.height
-            ),
-        }
-        .into());
-    }
-    Ok(cloud
-        .pixels
-        .iter()
-        .map(|&[u, v]| {
-            let i = (v as usize * img.width + u as usize) * 3;
-            img.data[i..i + 3].iter().any(|&c| c > 0)
+    cloud
+        .points_on_mask(&img, (depth.width, depth.height))
+        .ok_or_else(|| {
+            InferError::Argument {
+                what: "mask",
+                why: format!(
+                    "{} is {}x{}, the depth image {}x{}",
+                    path.display(),
+                    img.width,
+                    img.height,
+                    depth.width,
+                    depth.height
+                ),
+            }
+            .into()
         })
-        .collect())
 }
 
 /// Runs the proposer with a spinner-free log line and the timing.
@@ -374,7 +368,7 @@ pub fn run_bench_propose(
             "{}",
             serde_json::json!({"points": points, "threads": threads, "runs": runs, "fps_level0_s": f,
                 "ball_query_level0_s": b, "network_forward_s": n, "propose_total_s": t, "grasps": n_grasps,
-                "peak_rss_bytes": bench::peak_rss_bytes()})
+                "peak_rss_bytes": graspmolmo_model::peak_rss_bytes()})
         );
     } else {
         println!("Contact-GraspNet on {points} points, {threads} threads, median of {runs} runs ({n_grasps} grasps above the threshold)");
@@ -390,7 +384,7 @@ pub fn run_bench_propose(
             "| propose total (frame, forward, selection, camera frame) | {:.1} ms |",
             t * 1e3
         );
-        if let Some(r) = bench::peak_rss_bytes() {
+        if let Some(r) = graspmolmo_model::peak_rss_bytes() {
             println!("peak RSS: {:.1} MiB", r as f64 / (1u64 << 20) as f64);
         }
     }
