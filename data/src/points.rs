@@ -311,7 +311,7 @@ pub fn points_to_text(points: &[Point], label_text: &str, alt_text: &str) -> Str
 }
 
 /// [`points_to_text`] with the texts XML-escaped (for labels we make up, e.g. synthetic data).
-pub fn format_points(points: &[Point], alt: &str, text: &str) -> String {
+pub fn points_to_text_escaped(points: &[Point], alt: &str, text: &str) -> String {
     points_to_text(points, &escape(text), &escape(alt))
 }
 

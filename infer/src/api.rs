@@ -12,6 +12,7 @@ use graspmolmo_data::{
 };
 use serde::{Deserialize, Serialize};
 
+pub use crate::predictor::CandidateSource;
 use crate::proposer::{FileProposer, GraspConvention, ProposeOptions};
 use crate::Prediction;
 
@@ -321,17 +322,6 @@ impl PredictRequest {
             intrinsics,
         })
     }
-}
-
-/// Where a decoded predict request's candidates come from.
-#[derive(Debug, Clone)]
-pub enum CandidateSource {
-    /// One set for every task, or one per task.
-    Given(Vec<Vec<CameraFromGrasp>>),
-    Propose {
-        options: ProposeOptions,
-        pose: Option<WorldFromCamera>,
-    },
 }
 
 /// A predict request, checked and decoded.

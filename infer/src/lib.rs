@@ -17,7 +17,10 @@ pub mod runner;
 pub mod serve;
 
 pub use error::InferError;
-pub use predictor::{FrameRef, GraspPredictor, Outcome, PredictOptions, Prediction, Timings};
+pub use predictor::{
+    candidate_sets, CandidateSource, FrameRef, GraspPredictor, Outcome, PredictOptions, Prediction,
+    Timings,
+};
 pub use proposer::{
     ContactGraspNetProposer, FileProposer, GraspProposer, Proposal, ProposeOptions, ProposerScene,
 };

@@ -9,6 +9,7 @@ use candle_core::Device;
 use graspmolmo_data::points::grasp_description;
 use graspmolmo_data::{
     parse_point, CameraFromGrasp, Intrinsics, PointCloud, PointParse, PromptTemplate, RgbImage,
+    WorldFromCamera,
 };
 use graspmolmo_model::{GenerationConfig, WeightFormat};
 use graspmolmo_weights::hub::{resolve, ModelSource};
@@ -16,6 +17,7 @@ use graspmolmo_weights::hub::{resolve, ModelSource};
 use crate::matcher::{
     check_candidates, match_indexed, CandidateMatch, CloudIndex, MatchOptions, MatchWarning,
 };
+use crate::proposer::{ContactGraspNetProposer, ProposalRun, ProposeOptions, ProposerScene};
 use crate::{InferError, MolmoRunner, PointOut, Result};
 
 /// Longest task accepted, in characters; longer tasks are rejected (not truncated), because a
@@ -38,6 +40,84 @@ impl Default for PredictOptions {
             matching: MatchOptions::default(),
         }
     }
+}
+
+impl PredictOptions {
+    /// The defaults with a request's (or a command line's) choices: the template, at most
+    /// `max_new_tokens` new tokens (default 256) and the matcher's `max_fallback_distance`.
+    pub fn with(
+        template: PromptTemplate,
+        max_new_tokens: Option<usize>,
+        max_fallback_distance: Option<f64>,
+    ) -> Self {
+        let mut options = Self {
+            template,
+            ..Self::default()
+        };
+        if let Some(n) = max_new_tokens {
+            options.generation.max_new_tokens = n;
+        }
+        options.matching.max_fallback_distance = max_fallback_distance;
+        options
+    }
+}
+
+/// Where a prediction's candidate grasps come from.
+#[derive(Debug, Clone)]
+pub enum CandidateSource {
+    /// Camera-frame sets: one for every task, or one per task.
+    Given(Vec<Vec<CameraFromGrasp>>),
+    /// Contact-GraspNet on the frame's cloud, with these options (`pose`: world-from-camera,
+    /// estimated from the cloud when absent).
+    Propose {
+        options: ProposeOptions,
+        pose: Option<WorldFromCamera>,
+    },
+}
+
+/// The candidate sets of `source` on a frame's `cloud`: the given sets, or the one set
+/// `proposer` proposes with `source`'s options, with its run (for drawing and timing). An empty
+/// proposal is refused (nothing to choose from), the error ending with `empty_hint`, what the
+/// caller's user can change (a flag, a request field).
+pub fn candidate_sets(
+    source: &CandidateSource,
+    proposer: Option<&mut ContactGraspNetProposer>,
+    cloud: &PointCloud,
+    empty_hint: &str,
+) -> Result<(Vec<Vec<CameraFromGrasp>>, Option<ProposalRun>)> {
+    let (options, pose) = match source {
+        CandidateSource::Given(sets) => return Ok((sets.clone(), None)),
+        CandidateSource::Propose { options, pose } => (options, pose),
+    };
+    let proposer = proposer.ok_or_else(|| InferError::Argument {
+        what: "propose",
+        why: "no proposer is loaded: give candidates instead".into(),
+    })?;
+    proposer.options = options.clone();
+    let t = Instant::now();
+    let run = proposer.run(&ProposerScene {
+        cloud,
+        world_from_camera: pose.as_ref(),
+        mask: None,
+    })?;
+    tracing::info!(
+        "proposed {} grasps from {} points in {:.2} s ({} removed by the collision filter)",
+        run.proposals.len(),
+        run.points_used,
+        t.elapsed().as_secs_f64(),
+        run.collisions_removed
+    );
+    if run.proposals.is_empty() {
+        return Err(InferError::Argument {
+            what: "candidates",
+            why: format!(
+                "Contact-GraspNet proposed no grasp above confidence {} ({empty_hint})",
+                options.threshold
+            ),
+        });
+    }
+    let set = run.proposals.iter().map(|p| p.pose).collect();
+    Ok((vec![set], Some(run)))
 }
 
 /// What the matcher made of the answer.

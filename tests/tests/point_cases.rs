@@ -1,6 +1,8 @@
 //! Point parsing equals GraspMolmo's `parse_point` on every case of `grasp-match/grasp_cases.json`.
 
-use graspmolmo_data::points::{format_points, grasp_description, graspmolmo_target, parse_points};
+use graspmolmo_data::points::{
+    grasp_description, graspmolmo_target, parse_points, points_to_text_escaped,
+};
 use graspmolmo_data::{parse_point, Point, PointParse};
 use graspmolmo_tests::{json_f64, read_json, same_f64};
 
@@ -73,7 +75,7 @@ fn formatting_round_trips() {
         parse_point(&target).point(),
         Some(Point { x: 61.5, y: 40.6 })
     );
-    let multi = format_points(
+    let multi = points_to_text_escaped(
         &[Point { x: 30.1, y: 44.4 }, Point { x: 10.0, y: 20.5 }],
         "mugs",
         "mugs",
@@ -84,7 +86,12 @@ fn formatting_round_trips() {
     );
     assert_eq!(parse_points(&multi).len(), 2);
     assert_eq!(
-        parse_point(&format_points(&[Point { x: 1.0, y: 2.0 }], "a & <b>", "x")).point(),
+        parse_point(&points_to_text_escaped(
+            &[Point { x: 1.0, y: 2.0 }],
+            "a & <b>",
+            "x"
+        ))
+        .point(),
         Some(Point { x: 1.0, y: 2.0 })
     );
 }

@@ -3,7 +3,7 @@
 //! target `The <colour> <shape> is here.<point x=".." y=".." alt="<colour> <shape>"><colour>
 //! <shape></point>` (Molmo's point syntax, percentages). Example `i` depends only on (seed, i).
 
-use graspmolmo_data::points::{format_points, parse_point, Point};
+use graspmolmo_data::points::{parse_point, points_to_text_escaped, Point};
 use graspmolmo_data::RgbImage;
 
 use crate::data::{Dataset, Example, ImageSource, Message, SplitMix64};
@@ -198,7 +198,10 @@ impl SyntheticPointing {
         };
         (
             prompt,
-            format!("The {name} is here.{}", format_points(&[p], &name, &name)),
+            format!(
+                "The {name} is here.{}",
+                points_to_text_escaped(&[p], &name, &name)
+            ),
         )
     }
 

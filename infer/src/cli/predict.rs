@@ -7,7 +7,6 @@ use anyhow::Context;
 use clap::ValueEnum;
 use graspmolmo_data::RgbImage;
 use graspmolmo_infer::InferError;
-use graspmolmo_model::GenerationConfig;
 
 use super::propose::{self, ProposerArgs};
 use super::{open_image, DtypeArg};
@@ -308,7 +307,9 @@ fn predict_and_report(
     args: &PredictArgs,
 ) -> anyhow::Result<u8> {
     use graspmolmo_data::{PromptTemplate, RgbdFrame};
-    use graspmolmo_infer::{FrameRef, GraspPredictor, PredictOptions};
+    use graspmolmo_infer::{
+        candidate_sets, CandidateSource, FrameRef, GraspPredictor, PredictOptions,
+    };
     use graspmolmo_weights::hub::ModelSource;
     let SceneFiles {
         rgb,
@@ -322,37 +323,29 @@ fn predict_and_report(
     })?;
     let frame = RgbdFrame::new(rgb.clone(), depth.clone(), *k).map_err(InferError::from)?;
     let cloud = frame.cloud();
-    let (candidates, proposals) = match candidates {
-        Candidates::Given(c) => (c.clone(), None),
+    let (source, mut proposer) = match candidates {
+        Candidates::Given(c) => (CandidateSource::Given(vec![c.clone()]), None),
         Candidates::Propose { args, pose } => {
             let proposer = args.load()?;
-            let run = propose::propose(&proposer, &cloud, pose.as_ref(), None)?;
-            if run.proposals.is_empty() {
-                return Err(InferError::Argument {
-                    what: "candidates",
-                    why: format!(
-                        "Contact-GraspNet proposed no grasp above confidence {} (try a lower --threshold or give --grasps)",
-                        args.threshold
-                    ),
-                }
-                .into());
-            }
-            let poses = run.proposals.iter().map(|p| p.pose).collect();
-            (poses, Some(run.proposals))
+            let source = CandidateSource::Propose {
+                options: proposer.options.clone(),
+                pose: *pose,
+            };
+            (source, Some(proposer))
         }
     };
-    let candidates = &candidates;
-    let options = PredictOptions {
+    let (sets, run) = candidate_sets(
+        &source,
+        proposer.as_mut(),
+        &cloud,
+        "try a lower --threshold or give --grasps",
+    )?;
+    let proposals = run.map(|r| r.proposals);
+    let options = PredictOptions::with(
         template,
-        generation: GenerationConfig {
-            max_new_tokens: args.max_new_tokens,
-            ..Default::default()
-        },
-        matching: graspmolmo_infer::matcher::MatchOptions {
-            max_fallback_distance: args.max_fallback_distance,
-            ..Default::default()
-        },
-    };
+        Some(args.max_new_tokens),
+        args.max_fallback_distance,
+    );
     if let Some(out) = &args.out {
         if out.exists() && !out.is_dir() {
             return Err(InferError::Argument {
@@ -377,7 +370,7 @@ fn predict_and_report(
             intrinsics: k,
         },
         &task_refs,
-        &[candidates],
+        &[sets[0].as_slice()],
     )?;
     report(&preds, rgb, k, proposals.as_deref(), args)
 }

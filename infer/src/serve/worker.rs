@@ -7,12 +7,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
-use graspmolmo_model::{GenerationConfig, WeightFormat};
+use graspmolmo_model::WeightFormat;
 use graspmolmo_weights::hub::ModelSource;
 use tokio::sync::{mpsc, oneshot};
 
 use super::metrics::Metrics;
 use crate::api::{CandidateSource, DecodedPredict, DecodedPropose};
+use crate::predictor::candidate_sets;
 use crate::proposer::{ContactGraspNetProposer, ProposalRun, ProposerScene};
 use crate::{FrameRef, GraspPredictor, InferError, PredictOptions, Prediction};
 
@@ -208,46 +209,25 @@ fn predict(
     queue_ms: f64,
     metrics: &Metrics,
 ) -> Result<Done, InferError> {
-    let (sets, propose_ms) = match &req.candidates {
-        CandidateSource::Given(sets) => (sets.clone(), None),
-        CandidateSource::Propose { options, pose } => {
-            let (run, t) = propose(
-                proposer,
-                &DecodedPropose {
-                    cloud: req.frame.cloud.clone(),
-                    pose: *pose,
-                    mask: None,
-                    options: options.clone(),
-                },
-            )?;
-            metrics.stage("propose", t);
-            if run.proposals.is_empty() {
-                return Err(InferError::Argument {
-                    what: "candidates",
-                    why: format!(
-                        "Contact-GraspNet proposed no grasp above confidence {} (lower proposer.threshold or send candidates)",
-                        options.threshold
-                    ),
-                });
-            }
-            (
-                vec![run.proposals.iter().map(|p| p.pose).collect()],
-                Some(t),
-            )
-        }
-    };
-    let defaults = PredictOptions::default();
-    let mut options = PredictOptions {
-        template: req.template.clone(),
-        generation: GenerationConfig {
-            max_new_tokens: req
-                .max_new_tokens
-                .unwrap_or(defaults.generation.max_new_tokens),
-            ..defaults.generation
-        },
-        ..defaults
-    };
-    options.matching.max_fallback_distance = req.max_fallback_distance;
+    if matches!(req.candidates, CandidateSource::Propose { .. }) && proposer.is_none() {
+        return Err(no_proposer());
+    }
+    let t = Instant::now();
+    let (sets, run) = candidate_sets(
+        &req.candidates,
+        proposer,
+        &req.frame.cloud,
+        "lower proposer.threshold or send candidates",
+    )?;
+    let propose_ms = run.map(|_| ms(t));
+    if let Some(t) = propose_ms {
+        metrics.stage("propose", t);
+    }
+    let options = PredictOptions::with(
+        req.template.clone(),
+        req.max_new_tokens,
+        req.max_fallback_distance,
+    );
     let tasks: Vec<&str> = req.tasks.iter().map(String::as_str).collect();
     let set_refs: Vec<&[graspmolmo_data::CameraFromGrasp]> =
         sets.iter().map(Vec::as_slice).collect();
