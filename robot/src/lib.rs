@@ -1,14 +1,17 @@
 //! Executing a chosen grasp on a Franka FR3: the arm's kinematics and limits ([`fr3`]), hand-eye
 //! calibration ([`calibration`]), jerk-limited joint trajectories ([`trajectory`]), the grasp plan
-//! with its safety checks ([`plan`]), the `Robot` trait ([`backend`]) with a simulated backend
-//! ([`sim`]) and the real FR3 over FCI ([`fci`], feature `fr3`), and episode logs in MCAP with
-//! Foxglove schemas ([`log`]).
+//! with its safety checks ([`plan`]) and a camera-frame grasp planned through the calibration
+//! ([`grasp`]), the `Robot` trait ([`backend`]) with a simulated backend ([`sim`]) and the real
+//! FR3 over FCI ([`fci`], feature `fr3`), running a plan on it ([`execute`]), and episode logs in
+//! MCAP with Foxglove schemas ([`log`]).
 
 pub mod backend;
 pub mod calibration;
+pub mod execute;
 #[cfg(feature = "fr3")]
 pub mod fci;
 pub mod fr3;
+pub mod grasp;
 pub mod log;
 pub mod plan;
 pub mod sim;

@@ -4,16 +4,17 @@
 use std::path::{Path, PathBuf};
 
 use graspmolmo_data::RgbImage;
-use graspmolmo_infer::grasp_plan::plan_prediction;
 use graspmolmo_infer::InferError;
 use graspmolmo_robot::calibration::{isometry, matrix, HandEye};
+use graspmolmo_robot::execute::{execute_plan, EpisodeFrame, ExecuteFailure, Executed};
 use graspmolmo_robot::fr3::{
     flange_from_hand, hand_from_tcp, Fr3, JointLimits, Joints, DOF, READY,
 };
+use graspmolmo_robot::grasp::plan_camera_grasp;
 use graspmolmo_robot::log::EpisodeLog;
-use graspmolmo_robot::plan::{plan_grasp, plan_move, GripperCommand, PlanConfig, Step};
+use graspmolmo_robot::plan::{plan_grasp, plan_move, GripperCommand, PlanConfig};
 use graspmolmo_robot::sim::SimRobot;
-use graspmolmo_robot::{Robot, RobotError, RobotState};
+use graspmolmo_robot::{Robot, RobotError};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 /// Exit code of `execute` when the plan is refused by a safety check (nothing moved).
@@ -611,7 +612,7 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         _ => None,
     };
     let cfg = PlanConfig::default();
-    let planned = match plan_prediction(
+    let planned = match plan_camera_grasp(
         &fr3,
         &start,
         &camera_from_grasp,
@@ -633,12 +634,7 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         Err(e) => return Err(robot_err(e)),
     };
     let summary = planned.steps_summary();
-    let (plan, base_from_camera, base_from_grasp, cloud_base) = (
-        &planned.plan,
-        planned.base_from_camera,
-        planned.base_from_grasp,
-        &planned.cloud_base,
-    );
+    let plan = &planned.plan;
     if a.dry_run {
         if a.json {
             println!("{}", planned.dry_run_json());
@@ -667,152 +663,58 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         }
         confirm(a.yes, "execute this plan")?;
     }
-    let mut log = a
+    let log = a
         .log
         .as_deref()
         .map(EpisodeLog::create)
         .transpose()
         .map_err(robot_err)?;
-    if let Some(l) = log.as_mut() {
-        if let Some(img) = &rgb {
-            l.rgb(0, "camera", img).map_err(robot_err)?;
-        }
-        if let Some(d) = &depth {
-            l.depth(0, "camera", d.width, d.height, &d.data)
-                .map_err(robot_err)?;
-        }
-        if let Some(c) = &cloud_base {
-            l.cloud(0, "base", c).map_err(robot_err)?;
-        }
-        l.transform(0, "base", "camera", &base_from_camera)
-            .map_err(robot_err)?;
-        l.grasps(0, "base", &[base_from_grasp], Some(0))
-            .map_err(robot_err)?;
-        l.event(0, 2, "plan checked; executing")
-            .map_err(robot_err)?;
-    }
-    let t0 = robot.state().map_err(robot_err)?.time;
-    let stamp = |t: f64| ((t - t0).max(0.0) * 1e9) as u64;
-    let mut result: Result<(), RobotError> = Ok(());
-    let mut grasped = false;
-    let mut moves = Vec::new();
-    for step in &plan.steps {
-        let now = stamp(robot.state().map_err(robot_err)?.time);
-        match step {
-            Step::Move { name, trajectory } => {
-                if let Some(l) = log.as_mut() {
-                    let _ = l.event(now, 2, &format!("move: {name}"));
-                }
-                let mut tick = 0usize;
-                let mut err = None;
-                let mut observer = |s: &RobotState| {
-                    if let Some(l) = log.as_mut() {
-                        let t = stamp(s.time);
-                        if let Err(e) = l.joints(t, s) {
-                            err = Some(e);
-                        }
-                        if tick.is_multiple_of(10) {
-                            let _ = l.transform(t, "base", "tcp", &fr3.tcp(&s.joints));
-                        }
-                    }
-                    tick += 1;
-                };
-                let r = robot.execute(trajectory, &mut observer);
-                if let Some(e) = err {
-                    result = Err(e);
-                    break;
-                }
-                match r {
-                    Err(e) => {
-                        result = Err(e);
-                        break;
-                    }
-                    Ok(x) => {
-                        let measured = robot.state().map_err(robot_err)?.joints;
-                        let planned = *trajectory.positions.last().unwrap_or(&measured);
-                        let (dp, dr) = pose_error(&fr3.flange(&planned), &fr3.flange(&measured));
-                        moves.push(serde_json::json!({"move": name, "planned_end": planned,
-                            "measured_end": measured, "flange_error_m": dp, "flange_error_rad": dr,
-                            "max_tracking_error_rad": x.max_tracking_error, "lost_cycles": x.lost_cycles}));
-                    }
-                }
-            }
-            Step::Gripper(c) => {
-                let r = robot.gripper(c);
-                let ok = match r {
-                    Ok(ok) => ok,
-                    Err(e) => {
-                        result = Err(e);
-                        break;
-                    }
-                };
-                if matches!(c, GripperCommand::Grasp { .. }) {
-                    grasped = ok;
-                }
-                if let Some(l) = log.as_mut() {
-                    let name = match c {
-                        GripperCommand::Move { .. } => "move",
-                        GripperCommand::Grasp { .. } => "grasp",
-                    };
-                    let width = robot.state().map_err(robot_err)?.gripper_width;
-                    l.gripper(now, width, name, grasped).map_err(robot_err)?;
-                }
-            }
-        }
-    }
-    if let Err(e) = result {
-        robot.stop();
-        let st = robot.state().ok();
-        if let Some(mut l) = log.take() {
-            // The log stays complete and readable: the fault, the robot's flags, then the end.
-            let t = st.as_ref().map_or(0, |s| stamp(s.time));
-            let flags = st.as_ref().map(|s| s.errors.join(", ")).unwrap_or_default();
-            let _ = l.event(
-                t,
-                4,
-                &format!(
-                    "{e}{}",
-                    if flags.is_empty() {
-                        String::new()
-                    } else {
-                        format!(" [robot flags: {flags}]")
-                    }
-                ),
-            );
-            let _ = l.finish();
-        }
-        if a.json {
-            println!(
-                "{}",
-                serde_json::json!({"status": "fault", "error": e.to_string(), "moves": moves,
-                    "robot_errors": st.map(|s| s.errors)})
-            );
-        }
-        if matches!(e, RobotError::Fault(_) | RobotError::Communication(_)) {
-            eprintln!("error: {e}\nthe motion stopped; run `graspmolmo robot recover` before the next one");
-            return Ok(EXIT_FAULT);
-        }
-        return Err(robot_err(e));
-    }
-    let st = robot.state().map_err(robot_err)?;
-    let written: Option<PathBuf> = match log {
-        Some(mut l) => {
-            l.event(stamp(st.time), 2, "done").map_err(robot_err)?;
-            Some(l.finish().map_err(robot_err)?)
-        }
-        None => None,
+    let frame = EpisodeFrame {
+        rgb: rgb.as_ref(),
+        depth: depth.as_ref(),
     };
+    let done = match execute_plan(robot.as_mut(), &fr3, &planned, log, frame) {
+        Ok(done) => done,
+        Err(f) if !f.moved => return Err(robot_err(f.error)),
+        Err(f) => {
+            let ExecuteFailure {
+                error: e,
+                moves,
+                robot_errors,
+                ..
+            } = *f;
+            if a.json {
+                println!(
+                    "{}",
+                    serde_json::json!({"status": "fault", "error": e.to_string(), "moves": moves,
+                        "robot_errors": robot_errors})
+                );
+            }
+            if matches!(e, RobotError::Fault(_) | RobotError::Communication(_)) {
+                eprintln!("error: {e}\nthe motion stopped; run `graspmolmo robot recover` before the next one");
+                return Ok(EXIT_FAULT);
+            }
+            return Err(robot_err(e));
+        }
+    };
+    let Executed {
+        moves,
+        grasped,
+        duration_s,
+        final_joints,
+        log: written,
+    } = done;
     if a.json {
         println!(
             "{}",
             serde_json::json!({"status": "executed", "steps": summary, "moves": moves,
-            "duration_s": st.time - t0, "final_joints": st.joints, "grasped": grasped, "log": written})
+            "duration_s": duration_s, "final_joints": final_joints, "grasped": grasped, "log": written})
         );
     } else {
         println!(
             "executed on {}: {:.2} s, object {}{}",
             a.backend.describe(),
-            st.time - t0,
+            duration_s,
             if grasped {
                 "grasped"
             } else {
@@ -822,12 +724,6 @@ pub fn run_execute(a: &ExecuteArgs) -> anyhow::Result<u8> {
         );
     }
     Ok(if grasped { 0 } else { EXIT_EMPTY_GRASP })
-}
-
-/// Position (m) and rotation (rad) difference of two poses.
-fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
-    let d = a.inverse() * b;
-    (d.translation.vector.norm(), d.rotation.angle())
 }
 
 /// Asks before the arm moves: `--yes`, or `yes` typed on a terminal; refused otherwise.

@@ -510,8 +510,14 @@ fn plan_request(body: &[u8]) -> Result<serde_json::Value, ApiError> {
         return Err(api::field_error("start_joints", "not finite").into());
     }
     let cfg = graspmolmo_robot::plan::PlanConfig::default();
-    match crate::grasp_plan::plan_prediction(&arm, &start, &grasp, &hand_eye, cloud.as_ref(), &cfg)
-    {
+    match graspmolmo_robot::grasp::plan_camera_grasp(
+        &arm,
+        &start,
+        &grasp,
+        &hand_eye,
+        cloud.as_ref(),
+        &cfg,
+    ) {
         Ok(p) => Ok(p.dry_run_json()),
         Err(e @ (RobotError::Refused(_) | RobotError::Unreachable { .. })) => {
             Ok(serde_json::json!({"status": "refused", "reason": e.to_string()}))
