@@ -437,3 +437,68 @@ pub fn files(scene: &SampleScene) -> crate::Result<Vec<(&'static str, Vec<u8>)>>
         ),
     ])
 }
+
+/// The committed sample scene's files (`assets/sample-scene`, written by [`files`]), built into
+/// the library so that `demo` and the service run on a fresh install without the repository.
+#[derive(Debug, Clone, Copy)]
+pub struct SampleSceneFiles {
+    pub rgb_png: &'static [u8],
+    /// 16-bit PNG, millimetres.
+    pub depth_png: &'static [u8],
+    pub intrinsics_json: &'static [u8],
+    /// The candidate grasps, [K, 4, 4] f64, camera frame.
+    pub grasps_npy: &'static [u8],
+    /// World-from-camera, 4x4 rows.
+    pub camera_pose_json: &'static [u8],
+}
+
+/// The built-in sample scene.
+pub const SAMPLE_SCENE: SampleSceneFiles = SampleSceneFiles {
+    rgb_png: include_bytes!("../../assets/sample-scene/rgb.png"),
+    depth_png: include_bytes!("../../assets/sample-scene/depth.png"),
+    intrinsics_json: include_bytes!("../../assets/sample-scene/intrinsics.json"),
+    grasps_npy: include_bytes!("../../assets/sample-scene/grasps.npy"),
+    camera_pose_json: include_bytes!("../../assets/sample-scene/camera_pose.json"),
+};
+
+/// The built-in sample scene decoded.
+#[derive(Debug, Clone)]
+pub struct SampleFrame {
+    pub rgb: RgbImage,
+    pub depth: DepthImage,
+    pub intrinsics: Intrinsics,
+    pub grasps: Vec<CameraFromGrasp>,
+    pub world_from_camera: WorldFromCamera,
+}
+
+impl SampleSceneFiles {
+    /// The files decoded (errors name the file; the built-in ones always decode).
+    pub fn decode(&self) -> crate::Result<SampleFrame> {
+        use crate::DataError;
+        let bad = |name: &str, e: &dyn std::fmt::Display| DataError::Read {
+            path: std::path::PathBuf::from(format!("sample-scene/{name}")),
+            reason: e.to_string(),
+        };
+        let rgb = RgbImage::decode(self.rgb_png)?;
+        let depth = DepthImage::decode_png(self.depth_png, 0.001)?;
+        let text =
+            std::str::from_utf8(self.intrinsics_json).map_err(|e| bad("intrinsics.json", &e))?;
+        let intrinsics = Intrinsics::from_json(text)?;
+        let name = std::path::Path::new("sample-scene/grasps.npy");
+        let grasps = crate::geometry::grasps_from_npy(
+            &crate::npy::NpyArray::from_bytes(self.grasps_npy, name)?,
+            name,
+        )?;
+        let m: [[f64; 4]; 4] = serde_json::from_slice(self.camera_pose_json)
+            .map_err(|e| bad("camera_pose.json", &e))?;
+        // As written by `files` (rounded by JSON, so not re-checked for rigidity).
+        let world_from_camera = WorldFromCamera::from_matrix_unchecked(m);
+        Ok(SampleFrame {
+            rgb,
+            depth,
+            intrinsics,
+            grasps,
+            world_from_camera,
+        })
+    }
+}

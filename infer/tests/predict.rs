@@ -537,6 +537,30 @@ fn committed_sample_scene_is_what_the_generator_makes() {
             "assets/sample-scene/{name} differs from the generator's output"
         );
     }
+    // The built-in copy (what demo and the service read) decodes to the generator's scene.
+    let built_in = graspmolmo_data::sample_scene::SAMPLE_SCENE
+        .decode()
+        .unwrap();
+    assert_eq!(built_in.rgb, scene.rgb);
+    let mm: Vec<u16> = built_in
+        .depth
+        .data
+        .iter()
+        .map(|&d| (d as f64 * 1000.0).round() as u16)
+        .collect();
+    assert_eq!(mm, scene.depth_mm);
+    assert_eq!(built_in.intrinsics, scene.intrinsics);
+    assert_eq!(built_in.grasps.len(), scene.grasps.len());
+    for (a, b) in built_in.grasps.iter().zip(&scene.grasps) {
+        for (ra, rb) in a.m.iter().zip(&b.m) {
+            for (x, y) in ra.iter().zip(rb) {
+                assert!(
+                    (x - y).abs() < 1e-12,
+                    "a built-in grasp differs: {x} vs {y}"
+                );
+            }
+        }
+    }
     // Candidates are rigid and lie on the objects: most have cloud points in their finger volume.
     let cloud = scene.depth().to_cloud(&scene.intrinsics);
     let index = graspmolmo_infer::matcher::CloudIndex::build(&cloud).unwrap();

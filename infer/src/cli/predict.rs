@@ -176,27 +176,18 @@ impl DemoCmd {
             propose,
             proposer,
         } = self;
-        use graspmolmo_data::{geometry::grasps_from_npy, npy::NpyArray};
-        use graspmolmo_data::{DepthImage, Intrinsics};
-        let [rgb, depth, intrinsics, grasps, camera_pose] = SAMPLE_SCENE;
-        let rgb = RgbImage::decode(rgb).map_err(InferError::from)?;
-        let depth = DepthImage::decode_png(depth, 0.001).map_err(InferError::from)?;
-        let k =
-            Intrinsics::from_json(std::str::from_utf8(intrinsics)?).map_err(InferError::from)?;
-        let name = Path::new("sample-scene/grasps.npy");
-        let candidates = grasps_from_npy(
-            &NpyArray::from_bytes(grasps, name).map_err(InferError::from)?,
-            name,
-        )
-        .map_err(InferError::from)?;
+        let graspmolmo_data::sample_scene::SampleFrame {
+            rgb,
+            depth,
+            intrinsics: k,
+            grasps: candidates,
+            world_from_camera,
+        } = graspmolmo_data::sample_scene::SAMPLE_SCENE
+            .decode()
+            .map_err(InferError::from)?;
         let candidates = if propose {
-            let m: [[f64; 4]; 4] = serde_json::from_slice(camera_pose)?;
             Candidates::Propose {
-                pose: Some(
-                    proposer
-                        .camera_pose()?
-                        .unwrap_or(graspmolmo_data::WorldFromCamera::from_matrix_unchecked(m)),
-                ),
+                pose: Some(proposer.camera_pose()?.unwrap_or(world_from_camera)),
                 args: Box::new(proposer),
             }
         } else {
@@ -569,12 +560,3 @@ fn predict_remote(
         Err(e) => Err(e.into()),
     }
 }
-
-/// The sample scene's files, built into the binary (`assets/sample-scene`, made by `graspmolmo sample-scene`).
-pub const SAMPLE_SCENE: [&[u8]; 5] = [
-    include_bytes!("../../../assets/sample-scene/rgb.png"),
-    include_bytes!("../../../assets/sample-scene/depth.png"),
-    include_bytes!("../../../assets/sample-scene/intrinsics.json"),
-    include_bytes!("../../../assets/sample-scene/grasps.npy"),
-    include_bytes!("../../../assets/sample-scene/camera_pose.json"),
-];

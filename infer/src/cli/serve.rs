@@ -193,13 +193,13 @@ impl ServeCmd {
 
 /// The sample scene with its stored grasps as a predict request.
 fn sample_request(task: &str) -> anyhow::Result<graspmolmo_infer::api::PredictRequest> {
-    let [rgb, depth, intrinsics, grasps, _] = super::predict::SAMPLE_SCENE;
+    let files = graspmolmo_data::sample_scene::SAMPLE_SCENE;
     Ok(graspmolmo_infer::api::PredictRequest::with_candidates(
-        rgb.to_vec(),
-        depth.to_vec(),
-        serde_json::from_slice(intrinsics)?,
+        files.rgb_png.to_vec(),
+        files.depth_png.to_vec(),
+        serde_json::from_slice(files.intrinsics_json)?,
         vec![task.to_string()],
-        grasps.to_vec(),
+        files.grasps_npy.to_vec(),
     ))
 }
 
