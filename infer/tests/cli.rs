@@ -3,14 +3,11 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use candle_core::{DType, Device, Tensor};
 use graspmolmo_tests::{fixture, read_json};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 /// The PNG of a preprocess fixture named by its safetensors path (via preprocess_cases.json).
 fn png_of(preprocess_fixture: &str) -> PathBuf {

@@ -11,9 +11,7 @@ use graspmolmo_data::datagen::render::renderer_for_tests;
 use graspmolmo_data::datasets::prism::{Prism, Split, FAR_CLIP};
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 fn run_ok(c: &mut Command) -> std::process::Output {
     let o = c.output().unwrap();

@@ -13,9 +13,7 @@ use graspmolmo_data::datasets::taskgrasp::TaskGraspImage;
 use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
 use graspmolmo_tests::{copy_dir, fixture, read_json};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 /// A writable copy of the fixture datasets (the tar index is cached beside the data).
 fn datasets() -> (tempfile::TempDir, PathBuf) {

@@ -5,13 +5,10 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::Command;
 
 use graspmolmo_tests::{fixture, proposer_checkpoint, read_mcap, sample_scene as scene};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 fn execute(prediction: &Path, calibration: &Path, log: &Path) -> std::process::Output {
     bin()

@@ -14,6 +14,8 @@ use graspmolmo_tests::franka_sim::{FrankaSim, SimOptions};
 use graspmolmo_tests::{fixture, proposer_checkpoint, read_mcap, sample_scene as scene};
 use serde_json::Value;
 
+use crate::bin;
+
 const FR3: [&str; 6] = [
     "--robot",
     "fr3",
@@ -26,10 +28,6 @@ const FR3: [&str; 6] = [
 /// The hand-eye calibration of the sample scene.
 fn calibration() -> PathBuf {
     scene("calibration.json")
-}
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
 }
 
 fn text(o: &Output) -> String {

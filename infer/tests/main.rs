@@ -12,3 +12,8 @@ mod fr3_sim;
 mod predict;
 mod propose;
 mod serve;
+
+/// The `graspmolmo` binary this crate built, for the modules' command-line tests.
+fn bin() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
+}

@@ -14,9 +14,7 @@ use graspmolmo_tests::grasp_match::Fixture;
 use graspmolmo_tests::{fixture, read_json};
 use graspmolmo_weights::hub::ModelSource;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 /// A hub cache holding `model_dir` as `allenai/GraspMolmo` at a fake commit, like the Python tools lay it out.
 fn hub_cache(model_dir: &Path) -> tempfile::TempDir {

@@ -6,7 +6,6 @@
 
 use std::io::{Read, Write};
 use std::path::Path;
-use std::process::Command;
 
 use candle_core::Device;
 use graspmolmo_data::{PointCloud, WorldFromCamera};
@@ -17,9 +16,7 @@ use graspmolmo_model::ModelError;
 use graspmolmo_tests::{fixture, proposer_checkpoint, sample_scene as scene};
 use graspmolmo_weights::{Mismatch, WeightsError};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 fn read_npy(path: &Path) -> graspmolmo_data::npy::NpyArray {
     graspmolmo_data::npy::NpyArray::read(path).unwrap()

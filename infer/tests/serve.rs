@@ -16,9 +16,7 @@ use graspmolmo_infer::client::{Client, ClientError};
 use graspmolmo_tests::{fixture, sample_scene as scene};
 use serde_json::Value;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo"))
-}
+use crate::bin;
 
 /// A running `graspmolmo serve` on a free loopback port, killed when dropped.
 struct Serve {

@@ -4,13 +4,10 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use graspmolmo_tests::{copy_dir, fixture, read_json};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
-}
+use crate::bin;
 
 fn config(dir: &Path, data: &Path) -> PathBuf {
     let text = format!(

@@ -10,3 +10,8 @@ mod parity;
 mod pixmo;
 mod plan;
 mod run;
+
+/// The `graspmolmo-train` binary this crate built, for the modules' command-line tests.
+fn bin() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
+}

@@ -6,7 +6,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 
 use candle_core::{DType, Device, Tensor};
 use graspmolmo_tests::fixture;
@@ -15,9 +15,7 @@ use graspmolmo_train::config::RunConfig;
 use graspmolmo_train::run::Run;
 use graspmolmo_train::TrainError;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_graspmolmo-train"))
-}
+use crate::bin;
 
 /// A run config over the tiny model and 64x48 synthetic pointing images.
 fn config(dir: &Path, extra_optim: &str, run: &str) -> PathBuf {
