@@ -1,7 +1,7 @@
 """Checks a generated PRISM set with h5py (CI only; never needed at run time).
 
 Every `<scene_id>.hdf5` in the tar shards must hold the datasets, dtypes, shapes, compression
-and attributes of design/graspmolmo-pipeline.md section 3.7, and every CSV row must name an
+and attributes of docs/design/graspmolmo-pipeline.md section 3.7, and every CSV row must name an
 existing obs whose annotation's grasp_description equals matching_grasp_desc.
 
 Usage: python check_prism_h5.py <root>

@@ -1,4 +1,4 @@
-//! Scene geometry shared by every crate (`design/graspmolmo-pipeline.md` §1): rigid transforms
+//! Scene geometry shared by every crate (`docs/design/graspmolmo-pipeline.md` §1): rigid transforms
 //! whose type names both frames, camera intrinsics (OpenCV frame), 6-DoF grasps in the
 //! ACRONYM/Franka hand convention, the gripper's matching volume, and convention converters.
 

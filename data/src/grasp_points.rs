@@ -1,4 +1,4 @@
-//! Grasp points (`design/graspmolmo-pipeline.md` §2.4): a grasp's point is the cloud point inside
+//! Grasp points (`docs/design/graspmolmo-pipeline.md` §2.4): a grasp's point is the cloud point inside
 //! its finger volume nearest the palm point, else the nearest cloud point (the reference's
 //! `get_grasp_points`, lowest row on ties). [`CloudIndex`] answers both exactly with a voxel
 //! grid: O(N) build, per grasp the points under the box's bounds; the nearest-point fallback

@@ -1,4 +1,4 @@
-//! The Molmo image processor, reproduced exactly (`design/molmo-model.md` §8): TF antialiased
+//! The Molmo image processor, reproduced exactly (`docs/design/molmo-model.md` §8): TF antialiased
 //! bilinear resize in f32, letterbox padding with 0 before CLIP normalisation, tiling selection,
 //! overlapping 336x336 tiles plus a global crop, (dy, dx, c) patches, the off-by-one `image_masks`,
 //! the image token block and the closed-form `image_input_idx`.

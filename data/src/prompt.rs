@@ -1,5 +1,5 @@
 //! Prompt templates and the text/token formats of inference (" User: ... Assistant:") and training
-//! (prompt + target with the loss mask, `design/molmo-model.md` §12).
+//! (prompt + target with the loss mask, `docs/design/molmo-model.md` §12).
 
 use crate::{DataError, MolmoTokenizer, Result, SpecialTokens};
 

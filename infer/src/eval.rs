@@ -1,4 +1,4 @@
-//! The paper's benchmarks (`design/graspmolmo-pipeline.md` §4) as runs over a dataset: PRISM-Test
+//! The paper's benchmarks (`docs/design/graspmolmo-pipeline.md` §4) as runs over a dataset: PRISM-Test
 //! (§4.1) and TaskGrasp-Image (§4.2), with a model or the random baseline. Every sample's result
 //! is appended to `results.jsonl` and flushed as it finishes, so a killed run loses at most the
 //! sample in flight and `resume` continues where it stopped; the summary is computed from the

@@ -1,4 +1,4 @@
-//! The grasp matcher (`design/graspmolmo-pipeline.md` §2.4-2.8): each candidate's grasp point is
+//! The grasp matcher (`docs/design/graspmolmo-pipeline.md` §2.4-2.8): each candidate's grasp point is
 //! the cloud point inside its finger volume nearest the palm point (else the nearest cloud point),
 //! projected to pixels; the candidate nearest the predicted pixel wins, first index on ties.
 //! Same answers as the reference's K x N broadcast; the grasp points come from

@@ -1,7 +1,7 @@
 //! Grasp proposers: where the 6-DoF candidates GraspMolmo chooses from come from. The built-in
 //! [`ContactGraspNetProposer`] runs the network on the scene cloud; [`FileProposer`] reads
 //! candidates another proposer (M2T2, ...) wrote, converting their frame and convention
-//! (`design/graspmolmo-pipeline.md` §1.4). Both return camera-frame ACRONYM grasps (§1.1).
+//! (`docs/design/graspmolmo-pipeline.md` §1.4). Both return camera-frame ACRONYM grasps (§1.1).
 
 use std::path::{Path, PathBuf};
 

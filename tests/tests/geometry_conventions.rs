@@ -1,5 +1,5 @@
-//! Frame conventions of design/graspmolmo-pipeline.md §1.4-1.5 and the training token format of
-//! design/molmo-model.md §12.2.
+//! Frame conventions of docs/design/graspmolmo-pipeline.md §1.4-1.5 and the training token format of
+//! docs/design/molmo-model.md §12.2.
 
 use graspmolmo_data::geometry::{
     from_taskgrasp, opengl_to_opencv, world_to_camera, Camera, TaskGraspFrame, Transform, World,

@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use graspmolmo_model::{loading::expected_tensors, Config};
 use graspmolmo_tests::{fixture, read_json};
 
-/// The shape of a 7B-D tensor by the table of design/molmo-model.md §7 (block index stripped).
+/// The shape of a 7B-D tensor by the table of docs/design/molmo-model.md §7 (block index stripped).
 fn spec_shape(name: &str) -> Option<Vec<usize>> {
     let generic: String = name
         .split('.')

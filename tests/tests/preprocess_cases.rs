@@ -129,7 +129,7 @@ fn resize_cases_match() {
 
 #[test]
 fn tiling_table_of_the_spec() {
-    // design/molmo-model.md §8.3 (width x height -> rows, cols).
+    // docs/design/molmo-model.md §8.3 (width x height -> rows, cols).
     let cfg = ProcessorConfig::default();
     for (w, h, want) in [
         (640, 480, (2, 3)),

@@ -1,4 +1,4 @@
-//! PRISM data generation (`design/graspmolmo-pipeline.md` §5): the built-in procedural asset set
+//! PRISM data generation (`docs/design/graspmolmo-pipeline.md` §5): the built-in procedural asset set
 //! with named parts and grasp descriptions ([`assets`], on [`mesh`]), our antipodal grasp sampler
 //! checked against the Franka hand ([`antipodal`]), the processed asset library in ACRONYM's
 //! format ([`acronym`]) and its reader ([`library`]), scene composition with the view rules ([`scene`]), headless rendering

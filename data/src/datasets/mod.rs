@@ -1,5 +1,5 @@
 //! Readers of the paper's datasets, as the reference builds samples from them
-//! (`design/graspmolmo-pipeline.md` §3.7-§3.13, §4): [`prism`] (the allenai/PRISM Hugging Face
+//! (`docs/design/graspmolmo-pipeline.md` §3.7-§3.13, §4): [`prism`] (the allenai/PRISM Hugging Face
 //! layout, scenes read straight out of the tar shards) and [`taskgrasp`] (TaskGrasp-Image). Each
 //! yields evaluation samples (frame, cloud, candidates, label) and training examples (image,
 //! prompt, target). Nothing is loaded whole: a sample reads only its scene and view.

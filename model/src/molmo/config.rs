@@ -1,6 +1,6 @@
 //! Molmo's configuration: the Hugging Face `config.json` of a Molmo checkpoint (`Config`) and
 //! its vision tower settings (`VisionConfig`, overridable for test models), as specified in
-//! `design/molmo-model.md`.
+//! `docs/design/molmo-model.md`.
 
 use serde::Deserialize;
 

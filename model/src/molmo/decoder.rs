@@ -1,4 +1,4 @@
-//! Molmo's Qwen2-shaped decoder, as specified in `design/molmo-model.md`: RMS norms, rotary
+//! Molmo's Qwen2-shaped decoder, as specified in `docs/design/molmo-model.md`: RMS norms, rotary
 //! embeddings, the decoder blocks and the external KV cache they read and extend.
 
 use candle_core::{DType, Device, Module, Tensor, D};

@@ -1,5 +1,5 @@
 //! Molmo-7B-D (allenai/Molmo-7B-D-0924, the base of allenai/GraspMolmo) as specified in
-//! `design/molmo-model.md`: CLIP ViT-L/14-336 tower (23 blocks, two layer outputs concatenated),
+//! `docs/design/molmo-model.md`: CLIP ViT-L/14-336 tower (23 blocks, two layer outputs concatenated),
 //! pad embeddings, 2x2 attention pooling with the mean query, SwiGLU projector, and a Qwen2-shaped
 //! decoder whose `<im_patch>` embeddings receive the projected image features by addition.
 //!

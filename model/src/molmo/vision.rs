@@ -1,4 +1,4 @@
-//! Molmo's vision side, as specified in `design/molmo-model.md`: the CLIP ViT-L/14-336 tower (23
+//! Molmo's vision side, as specified in `docs/design/molmo-model.md`: the CLIP ViT-L/14-336 tower (23
 //! blocks, two layer outputs concatenated), pad embeddings, 2x2 attention pooling with the mean
 //! query and the SwiGLU projector (`VisionBackbone`), and the image inputs it encodes.
 
