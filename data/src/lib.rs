@@ -1,40 +1,20 @@
-//! Everything that is data before it is a tensor: the Molmo tokenizer and prompt templates, the
-//! exact Molmo image preprocessing (TF antialiased resize, tiling, crops, patches, masks, image
-//! token layout), the point syntax of Molmo/GraspMolmo answers, scene geometry and grasp points,
-//! the readers of the released datasets (PRISM, TaskGrasp-Image, PixMo), and PRISM data
-//! generation (`datagen`: assets, scenes, rendering, observation files, task matching), and
-//! drawing on images (`raster`) with the charts made of it (`chart`), and the binaries' logging
-//! setup (`logging`).
+//! The datasets and their generation: the readers of the released datasets (`datasets`: PRISM,
+//! TaskGrasp-Image, PixMo) and PRISM data generation (`datagen`: assets, scenes, rendering,
+//! observation files, task matching). The base they build on (geometry, images, tokenizer,
+//! preprocessing, ...) is `graspmolmo-core`, re-exported here under the same paths, so
+//! `graspmolmo_data::geometry` and `graspmolmo_core::geometry` are one module. Crates that need no
+//! dataset or renderer (the model, the robot, the weights) depend on `graspmolmo-core` alone.
 
-pub mod chart;
-pub mod cloud;
 pub mod datagen;
 pub mod datasets;
-pub mod error;
-pub mod formatter;
-pub mod fsutil;
-pub mod geometry;
-pub mod grasp_points;
-pub mod hand;
-pub mod image;
-pub mod logging;
-pub mod npy;
-pub mod points;
-pub mod preprocess;
-pub mod prompt;
-pub mod raster;
-pub mod rng;
-pub mod sample_scene;
-pub mod tokenizer;
-pub mod vec3;
 
-pub use cloud::{DepthImage, DepthOptions, PointCloud, RgbdFrame};
-pub use error::DataError;
-pub use geometry::{CameraFromGrasp, GripperGeometry, Intrinsics, Transform, WorldFromCamera};
-pub use image::RgbImage;
-pub use points::{parse_point, Point, PointParse};
-pub use preprocess::{MolmoInputs, Processor, ProcessorConfig};
-pub use prompt::{PromptTemplate, TrainingTokens};
-pub use tokenizer::{MolmoTokenizer, SpecialTokens};
-
-pub type Result<T> = std::result::Result<T, DataError>;
+pub use graspmolmo_core::{
+    chart, cloud, error, formatter, fsutil, geometry, grasp_points, hand, image, logging, npy,
+    points, preprocess, prompt, raster, rng, sample_scene, tokenizer, vec3,
+};
+pub use graspmolmo_core::{
+    parse_point, CameraFromGrasp, DataError, DepthImage, DepthOptions, GripperGeometry, Intrinsics,
+    MolmoInputs, MolmoTokenizer, Point, PointCloud, PointParse, Processor, ProcessorConfig,
+    PromptTemplate, Result, RgbImage, RgbdFrame, SpecialTokens, TrainingTokens, Transform,
+    WorldFromCamera,
+};

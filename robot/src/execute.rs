@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use graspmolmo_data::{DepthImage, RgbImage};
+use graspmolmo_core::{DepthImage, RgbImage};
 use nalgebra::Isometry3;
 
 use crate::fr3::{Fr3, Joints};

@@ -3,7 +3,7 @@
 //! one. Shared by `graspmolmo execute` and the service's `/v1/plan`; nothing moves here
 //! ([`crate::execute`] runs the plan).
 
-use graspmolmo_data::PointCloud;
+use graspmolmo_core::PointCloud;
 use nalgebra::{Isometry3, Point3};
 
 use crate::calibration::{matrix, HandEye};

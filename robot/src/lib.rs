@@ -44,4 +44,4 @@ pub enum RobotError {
 pub type Result<T> = std::result::Result<T, RobotError>;
 
 /// The seeded generator of IK restarts and tests.
-pub use graspmolmo_data::rng::SplitMix64 as SplitMix;
+pub use graspmolmo_core::rng::SplitMix64 as SplitMix;

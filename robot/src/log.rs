@@ -11,7 +11,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use base64::Engine;
-use graspmolmo_data::RgbImage;
+use graspmolmo_core::RgbImage;
 use nalgebra::{Isometry3, Point3};
 use serde_json::{json, Value};
 

@@ -7,7 +7,7 @@
 //! collisions of the hand and open fingers with the scene cloud. Self-collision of the arm is not
 //! modelled.
 
-use graspmolmo_data::hand::{HandCollisionModel, FINGER_TIP_DEPTH};
+use graspmolmo_core::hand::{HandCollisionModel, FINGER_TIP_DEPTH};
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 

@@ -1,4 +1,4 @@
-//! Atomic file writes (the implementation is `graspmolmo_data::fsutil`; here with the weights'
+//! Atomic file writes (the implementation is `graspmolmo_core::fsutil`; here with the weights'
 //! error type) and downloads streamed the same way, with a progress bar and a sha256 check.
 
 use std::io::Write;
@@ -8,7 +8,7 @@ use crate::{Result, WeightsError};
 
 /// Writes `bytes` to `path` atomically (temp file in the same folder + fsync + rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    graspmolmo_data::fsutil::write_atomic(path, bytes).map_err(|source| WeightsError::Io {
+    graspmolmo_core::fsutil::write_atomic(path, bytes).map_err(|source| WeightsError::Io {
         path: path.to_path_buf(),
         source,
     })
@@ -21,7 +21,7 @@ pub fn write_atomic_with(
     path: &Path,
     fill: impl FnOnce(&mut std::io::BufWriter<std::fs::File>, &Path) -> Result<()>,
 ) -> Result<()> {
-    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
+    let tmp = graspmolmo_core::fsutil::temp_beside(path).map_err(|source| WeightsError::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -61,7 +61,7 @@ pub fn download_to(
         path: path.to_path_buf(),
         source,
     };
-    let tmp = graspmolmo_data::fsutil::temp_beside(path).map_err(io)?;
+    let tmp = graspmolmo_core::fsutil::temp_beside(path).map_err(io)?;
     let bar = indicatif::ProgressBar::new(len.unwrap_or(0));
     bar.set_style(
         indicatif::ProgressStyle::with_template(
