@@ -11,7 +11,7 @@ use graspmolmo_data::datasets::prism::{self, Prism, Split, FAR_CLIP};
 use graspmolmo_data::datasets::taskgrasp::{Positives, TaskGraspImage};
 use graspmolmo_data::grasp_points::{CloudIndex, PointSource, MIN_Z};
 use graspmolmo_data::GripperGeometry;
-use graspmolmo_infer::matcher::{match_grasp, MatchOptions};
+use graspmolmo_predict::matcher::{match_grasp, MatchOptions};
 use graspmolmo_tests::{copy_dir, fixture, read_json};
 
 fn index() -> serde_json::Value {

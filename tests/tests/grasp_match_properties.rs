@@ -4,7 +4,7 @@
 
 use graspmolmo_data::geometry::{read_grasps, CameraFromGrasp, GripperGeometry};
 use graspmolmo_data::{DataError, DepthImage, Intrinsics, PointCloud, RgbImage, RgbdFrame};
-use graspmolmo_infer::matcher::{match_grasp, CloudIndex, MatchError, MatchOptions, PointSource};
+use graspmolmo_predict::matcher::{match_grasp, CloudIndex, MatchError, MatchOptions, PointSource};
 use proptest::prelude::*;
 
 /// The reference's `get_grasp_points` + `pred_grasp`, point by point (f64, first index on ties).
@@ -117,7 +117,7 @@ fn both(
     grasps: &[CameraFromGrasp],
     px: [f64; 2],
 ) -> (
-    Result<graspmolmo_infer::matcher::MatchResult, MatchError>,
+    Result<graspmolmo_predict::matcher::MatchResult, MatchError>,
     usize,
 ) {
     let k = Intrinsics::new(500.0, 500.0, 320.0, 240.0).unwrap();

@@ -179,7 +179,7 @@ fn two_ranks_equal_one_process_and_zero1_equals_the_unsharded_optimizer() {
     // The 2-rank checkpoint is a model folder the inference side loads unchanged.
     let ckpt = d.join("zero-b2/checkpoints/step-000003");
     let runner =
-        graspmolmo_infer::MolmoRunner::from_dir(&ckpt, candle_core::DType::F32, &Device::Cpu)
+        graspmolmo_predict::MolmoRunner::from_dir(&ckpt, candle_core::DType::F32, &Device::Cpu)
             .unwrap();
     let out = runner
         .generate(

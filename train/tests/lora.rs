@@ -135,7 +135,7 @@ fn only_adapters_train_and_the_merged_model_equals_base_plus_adapters() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let runner =
-        graspmolmo_infer::MolmoRunner::from_dir(&merged, candle_core::DType::F32, &Device::Cpu)
+        graspmolmo_predict::MolmoRunner::from_dir(&merged, candle_core::DType::F32, &Device::Cpu)
             .unwrap();
     let ids = runner
         .processor

@@ -183,7 +183,7 @@ fn one_batch_overfits_and_the_checkpoint_loads_for_inference_with_the_same_logit
         .process(&example.image.load().unwrap(), &message.prompt)
         .unwrap();
     let model = &run.model.model;
-    let image = graspmolmo_infer::inputs::image_inputs(&inputs, &Device::Cpu).unwrap();
+    let image = graspmolmo_predict::inputs::image_inputs(&inputs, &Device::Cpu).unwrap();
     let encoded = model.encode_image(&image).unwrap();
     let target_ids = run.processor.tokenizer.encode(&message.target).unwrap();
     let gen = model

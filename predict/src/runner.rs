@@ -4,8 +4,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use candle_core::Device;
-use graspmolmo_data::points::parse_points;
-use graspmolmo_data::{MolmoInputs, Processor, RgbImage};
+use graspmolmo_core::points::parse_points;
+use graspmolmo_core::{MolmoInputs, Processor, RgbImage};
 use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, WeightFormat};
 
 use crate::{inputs, Result};
@@ -108,7 +108,7 @@ impl MolmoRunner {
         let ids = prompts
             .iter()
             .map(|p| self.processor.with_prompt(prepared, p))
-            .collect::<graspmolmo_data::Result<Vec<_>>>()?;
+            .collect::<graspmolmo_core::Result<Vec<_>>>()?;
         let gens = self
             .model
             .generate_many_until(&ids, Some(encoded), cfg, cancelled)?;

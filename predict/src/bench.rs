@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device};
-use graspmolmo_data::{Processor, RgbImage};
+use graspmolmo_core::{Processor, RgbImage};
 use graspmolmo_model::{Config, DecoderWeights, Molmo, WeightFormat};
 use graspmolmo_weights::SyntheticBackend;
 
@@ -146,11 +146,11 @@ pub fn synthetic_scene(
     k: usize,
     seed: u64,
 ) -> (
-    graspmolmo_data::PointCloud,
-    graspmolmo_data::Intrinsics,
-    Vec<graspmolmo_data::CameraFromGrasp>,
+    graspmolmo_core::PointCloud,
+    graspmolmo_core::Intrinsics,
+    Vec<graspmolmo_core::CameraFromGrasp>,
 ) {
-    use graspmolmo_data::{CameraFromGrasp, DepthImage, Intrinsics};
+    use graspmolmo_core::{CameraFromGrasp, DepthImage, Intrinsics};
     let intr = Intrinsics::new(600.0, 600.0, width as f64 / 2.0, height as f64 / 2.0)
         .expect("valid intrinsics");
     let data = (0..height)
@@ -327,17 +327,17 @@ pub fn synthetic_tabletop(
     points: usize,
     seed: u64,
 ) -> (
-    graspmolmo_data::PointCloud,
-    graspmolmo_data::WorldFromCamera,
+    graspmolmo_core::PointCloud,
+    graspmolmo_core::WorldFromCamera,
 ) {
     use rand::SeedableRng;
-    let scene = graspmolmo_data::sample_scene::generate();
-    let (k, pose) = graspmolmo_data::sample_scene::camera();
+    let scene = graspmolmo_core::sample_scene::generate();
+    let (k, pose) = graspmolmo_core::sample_scene::camera();
     let full = scene.depth().to_cloud(&k);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let n = points.min(full.len());
     let idx = rand::seq::index::sample(&mut rng, full.len(), n);
-    let cloud = graspmolmo_data::PointCloud {
+    let cloud = graspmolmo_core::PointCloud {
         points: idx.iter().map(|i| full.points[i]).collect(),
         pixels: idx.iter().map(|i| full.pixels[i]).collect(),
     };

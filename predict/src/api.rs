@@ -4,9 +4,9 @@
 //! field at fault.
 
 use base64::Engine;
-use graspmolmo_data::geometry::grasps_from_npy;
-use graspmolmo_data::npy::NpyArray;
-use graspmolmo_data::{
+use graspmolmo_core::geometry::grasps_from_npy;
+use graspmolmo_core::npy::NpyArray;
+use graspmolmo_core::{
     CameraFromGrasp, DepthImage, DepthOptions, Intrinsics, PointCloud, PromptTemplate, RgbImage,
     WorldFromCamera,
 };
@@ -313,7 +313,7 @@ impl PredictRequest {
         let rgb = RgbImage::decode(&self.rgb.0).map_err(|e| field_error("rgb", e))?;
         let depth = decode_depth(&self.depth.0, self.depth_scale, self.depth_8bit, "depth")?;
         let intrinsics = decode_intrinsics(&self.intrinsics, "intrinsics")?;
-        let frame = graspmolmo_data::RgbdFrame::new(rgb.clone(), depth.clone(), intrinsics)
+        let frame = graspmolmo_core::RgbdFrame::new(rgb.clone(), depth.clone(), intrinsics)
             .map_err(|e| field_error("depth", e))?;
         Ok(DecodedFrame {
             cloud: frame.cloud(),

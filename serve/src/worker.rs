@@ -12,10 +12,10 @@ use graspmolmo_weights::hub::ModelSource;
 use tokio::sync::{mpsc, oneshot};
 
 use super::metrics::Metrics;
-use crate::api::{CandidateSource, DecodedPredict, DecodedPropose};
-use crate::predictor::candidate_sets;
-use crate::proposer::{ContactGraspNetProposer, ProposalRun, ProposerScene};
-use crate::{FrameRef, GraspPredictor, InferError, PredictOptions, Prediction};
+use graspmolmo_predict::api::{CandidateSource, DecodedPredict, DecodedPropose};
+use graspmolmo_predict::predictor::candidate_sets;
+use graspmolmo_predict::proposer::{ContactGraspNetProposer, ProposalRun, ProposerScene};
+use graspmolmo_predict::{FrameRef, GraspPredictor, InferError, PredictOptions, Prediction};
 
 /// Work for the model thread.
 pub enum Work {
@@ -229,7 +229,7 @@ fn predict(
         req.max_fallback_distance,
     );
     let tasks: Vec<&str> = req.tasks.iter().map(String::as_str).collect();
-    let set_refs: Vec<&[graspmolmo_data::CameraFromGrasp]> =
+    let set_refs: Vec<&[graspmolmo_core::CameraFromGrasp]> =
         sets.iter().map(Vec::as_slice).collect();
     let mut preds = predictor.predict_many_with(
         FrameRef {

@@ -2,13 +2,13 @@
 //! the cloud point inside its finger volume nearest the palm point (else the nearest cloud point),
 //! projected to pixels; the candidate nearest the predicted pixel wins, first index on ties.
 //! Same answers as the reference's K x N broadcast; the grasp points come from
-//! [`graspmolmo_data::grasp_points`] (a voxel grid with a k-d tree fallback: O(N) build, exact and
+//! [`graspmolmo_core::grasp_points`] (a voxel grid with a k-d tree fallback: O(N) build, exact and
 //! bounded for every input) and matching adds O(K) memory.
 
-use graspmolmo_data::geometry::RigidError;
-use graspmolmo_data::{CameraFromGrasp, GripperGeometry, Intrinsics, PointCloud};
+use graspmolmo_core::geometry::RigidError;
+use graspmolmo_core::{CameraFromGrasp, GripperGeometry, Intrinsics, PointCloud};
 
-pub use graspmolmo_data::grasp_points::{CloudError, CloudIndex, GraspPoint, PointSource, MIN_Z};
+pub use graspmolmo_core::grasp_points::{CloudError, CloudIndex, GraspPoint, PointSource, MIN_Z};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MatchError {

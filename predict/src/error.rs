@@ -3,11 +3,13 @@
 #[derive(Debug, thiserror::Error)]
 pub enum InferError {
     #[error(transparent)]
-    Data(#[from] graspmolmo_data::DataError),
+    Data(#[from] graspmolmo_core::DataError),
+    /// Boxed, as `Weights` and `Propose` are: the three are the large variants, and an error
+    /// of a few words keeps every `Result` of the pipeline small.
     #[error(transparent)]
-    Model(#[from] graspmolmo_model::ModelError),
+    Model(Box<graspmolmo_model::ModelError>),
     #[error(transparent)]
-    Weights(#[from] graspmolmo_weights::WeightsError),
+    Weights(Box<graspmolmo_weights::WeightsError>),
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
@@ -27,14 +29,16 @@ impl InferError {
             | InferError::Weights(_)
             | InferError::Argument { .. }
             | InferError::Match(_) => 2,
-            InferError::Model(
+            InferError::Model(m) => match m.as_ref() {
                 M::Config { .. }
                 | M::Weights(_)
                 | M::Unsupported { .. }
                 | M::FormatMismatch { .. }
-                | M::TooLong { .. },
-            ) => 2,
-            InferError::Model(M::Generation(_) | M::EmptyPrompt) => 2,
+                | M::TooLong { .. }
+                | M::Generation(_)
+                | M::EmptyPrompt => 2,
+                _ => 1,
+            },
             InferError::Propose(p) => {
                 use crate::proposer::ProposeError as P;
                 match p.as_ref() {
@@ -59,8 +63,20 @@ impl From<crate::proposer::ProposeError> for InferError {
     }
 }
 
-impl From<graspmolmo_data::grasp_points::CloudError> for InferError {
-    fn from(e: graspmolmo_data::grasp_points::CloudError) -> Self {
+impl From<graspmolmo_core::grasp_points::CloudError> for InferError {
+    fn from(e: graspmolmo_core::grasp_points::CloudError) -> Self {
         InferError::Match(e.into())
+    }
+}
+
+impl From<graspmolmo_model::ModelError> for InferError {
+    fn from(e: graspmolmo_model::ModelError) -> Self {
+        InferError::Model(Box::new(e))
+    }
+}
+
+impl From<graspmolmo_weights::WeightsError> for InferError {
+    fn from(e: graspmolmo_weights::WeightsError) -> Self {
+        InferError::Weights(Box::new(e))
     }
 }

@@ -6,8 +6,8 @@
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
-use graspmolmo_data::points::grasp_description;
-use graspmolmo_data::{
+use graspmolmo_core::points::grasp_description;
+use graspmolmo_core::{
     parse_point, CameraFromGrasp, Intrinsics, PointCloud, PointParse, PromptTemplate, RgbImage,
     WorldFromCamera,
 };

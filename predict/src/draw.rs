@@ -1,10 +1,10 @@
 //! Drawing a match onto a copy of the RGB image (never the input): every candidate's grasp point
 //! as a filled circle of radius 5 px (red), the chosen grasp as its projected finger "U" 2 px wide
 //! (blue), and the predicted point (green ring). Proposals are drawn as thin yellow "U"s. The
-//! primitives are `graspmolmo_data::raster`'s; the charts are in `graspmolmo_data::chart`.
+//! primitives are `graspmolmo_core::raster`'s; the charts are in `graspmolmo_core::chart`.
 
-use graspmolmo_data::raster::{disc, line};
-use graspmolmo_data::{CameraFromGrasp, GripperGeometry, Intrinsics, RgbImage};
+use graspmolmo_core::raster::{disc, line};
+use graspmolmo_core::{CameraFromGrasp, GripperGeometry, Intrinsics, RgbImage};
 
 use crate::matcher::{CandidateMatch, MIN_Z};
 

@@ -5,9 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
-use graspmolmo_data::geometry::{from_taskgrasp, world_to_camera, Camera, TaskGraspFrame, World};
-use graspmolmo_data::hand::HandCollisionModel;
-use graspmolmo_data::{CameraFromGrasp, PointCloud, Transform, WorldFromCamera};
+use graspmolmo_core::geometry::{from_taskgrasp, world_to_camera, Camera, TaskGraspFrame, World};
+use graspmolmo_core::hand::HandCollisionModel;
+use graspmolmo_core::{CameraFromGrasp, PointCloud, Transform, WorldFromCamera};
 use graspmolmo_model::{CgnConfig, ContactGraspNet, FpsSampling};
 
 use crate::matcher::{CloudIndex, MIN_Z};
@@ -212,7 +212,7 @@ impl ContactGraspNetProposer {
                 for (i, c) in mean.iter().enumerate() {
                     m[i][3] += c;
                 }
-                let world_g: Transform<World, graspmolmo_data::geometry::Grasp> =
+                let world_g: Transform<World, graspmolmo_core::geometry::Grasp> =
                     Transform::from_matrix_unchecked(m);
                 Proposal {
                     pose: world_to_camera(&world_from_camera, &world_g),
@@ -383,7 +383,7 @@ impl FileProposer {
                 };
                 match world_from_camera {
                     Some(wc) => {
-                        world_to_camera(wc, &g.relabel::<World, graspmolmo_data::geometry::Grasp>())
+                        world_to_camera(wc, &g.relabel::<World, graspmolmo_core::geometry::Grasp>())
                     }
                     None => g,
                 }
@@ -398,15 +398,15 @@ impl GraspProposer for FileProposer {
     }
 
     fn propose(&self, _scene: &ProposerScene<'_>) -> Result<Vec<Proposal>, ProposeError> {
-        let file_err = |path: &Path, e: graspmolmo_data::DataError| ProposeError::File {
+        let file_err = |path: &Path, e: graspmolmo_core::DataError| ProposeError::File {
             path: path.to_path_buf(),
             reason: e.to_string(),
         };
-        let raw = graspmolmo_data::geometry::read_grasps(&self.grasps)
+        let raw = graspmolmo_core::geometry::read_grasps(&self.grasps)
             .map_err(|e| file_err(&self.grasps, e))?;
         let conf: Vec<f32> = match &self.confidences {
             Some(p) => {
-                let a = graspmolmo_data::npy::NpyArray::read(p).map_err(|e| file_err(p, e))?;
+                let a = graspmolmo_core::npy::NpyArray::read(p).map_err(|e| file_err(p, e))?;
                 if a.data.len() != raw.len() {
                     return Err(ProposeError::File {
                         path: p.clone(),
@@ -473,11 +473,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let grasps = dir.path().join("g.npy");
         let conf = dir.path().join("c.npy");
-        let g0: Transform<World, graspmolmo_data::geometry::Grasp> = Transform::from_parts(
+        let g0: Transform<World, graspmolmo_core::geometry::Grasp> = Transform::from_parts(
             [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
             [0.1, 0.2, 0.3],
         );
-        let g1: Transform<World, graspmolmo_data::geometry::Grasp> = Transform::from_parts(
+        let g1: Transform<World, graspmolmo_core::geometry::Grasp> = Transform::from_parts(
             [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             [0.0, 0.0, 0.5],
         );
@@ -487,12 +487,12 @@ mod tests {
             .collect();
         std::fs::write(
             &grasps,
-            graspmolmo_data::npy::encode_f64(&grasps, &[2, 4, 4], &data).unwrap(),
+            graspmolmo_core::npy::encode_f64(&grasps, &[2, 4, 4], &data).unwrap(),
         )
         .unwrap();
         std::fs::write(
             &conf,
-            graspmolmo_data::npy::encode_f64(&conf, &[2], &[0.2, 0.9]).unwrap(),
+            graspmolmo_core::npy::encode_f64(&conf, &[2], &[0.2, 0.9]).unwrap(),
         )
         .unwrap();
         let wc: WorldFromCamera = Transform::from_parts(

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use graspmolmo_data::MolmoInputs;
+use graspmolmo_core::MolmoInputs;
 use graspmolmo_model::ImageInputs;
 
 use crate::Result;

@@ -25,8 +25,10 @@ use graspmolmo_model::WeightFormat;
 use graspmolmo_weights::hub::ModelSource;
 use tokio::sync::{mpsc, oneshot};
 
-use crate::api::{self, ErrorBody, ErrorDetail, FieldError, PredictResponse, ProposeResponse};
-use crate::InferError;
+use graspmolmo_predict::api::{
+    self, ErrorBody, ErrorDetail, FieldError, PredictResponse, ProposeResponse,
+};
+use graspmolmo_predict::InferError;
 use metrics::Metrics;
 use worker::{Done, Job, ModelInfo, Work, WorkerSetup};
 
@@ -494,7 +496,7 @@ fn plan_request(body: &[u8]) -> Result<serde_json::Value, ApiError> {
     use graspmolmo_robot::fr3::{Fr3, JointLimits, READY};
     use graspmolmo_robot::RobotError;
     let req: api::PlanRequest = api::parse_body(body)?;
-    let grasp = crate::grasp_plan::chosen_grasp(&req.prediction, "prediction")
+    let grasp = graspmolmo_predict::grasp_plan::chosen_grasp(&req.prediction, "prediction")
         .map_err(|e| api::field_error("prediction", e))?;
     let hand_eye = HandEye::from_json(&req.calibration.to_string(), "calibration")
         .map_err(|e| api::field_error("calibration", e))?;
