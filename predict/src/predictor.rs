@@ -94,19 +94,11 @@ pub fn candidate_sets(
         why: "no proposer is loaded: give candidates instead".into(),
     })?;
     proposer.options = options.clone();
-    let t = Instant::now();
     let run = proposer.run(&ProposerScene {
         cloud,
         world_from_camera: pose.as_ref(),
         mask: None,
     })?;
-    tracing::info!(
-        "proposed {} grasps from {} points in {:.2} s ({} removed by the collision filter)",
-        run.proposals.len(),
-        run.points_used,
-        t.elapsed().as_secs_f64(),
-        run.collisions_removed
-    );
     if run.proposals.is_empty() {
         return Err(InferError::Argument {
             what: "candidates",

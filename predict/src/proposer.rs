@@ -132,6 +132,7 @@ impl ContactGraspNetProposer {
     /// The whole run: valid points, downsampling, world frame, network, selection, camera frame,
     /// collision filter, top-k.
     pub fn run(&self, scene: &ProposerScene<'_>) -> Result<ProposalRun, ProposeError> {
+        let started = std::time::Instant::now();
         let opts = &self.options;
         let cloud = scene.cloud;
         if let Some(m) = scene.mask {
@@ -233,6 +234,13 @@ impl ContactGraspNetProposer {
         if let Some(k) = opts.top_k {
             proposals.truncate(k);
         }
+        tracing::info!(
+            "proposed {} grasps from {} points in {:.2} s ({} removed by the collision filter)",
+            proposals.len(),
+            input.len(),
+            started.elapsed().as_secs_f64(),
+            collisions_removed
+        );
         Ok(ProposalRun {
             proposals,
             world_from_camera,

@@ -43,14 +43,15 @@ checkpoint_every = 2
 
 /// `graspmolmo-train inspect --count N --json`: its rows, checked to be `count`.
 fn inspect(config: &Path, count: usize) -> Vec<serde_json::Value> {
+    inspect_with(config, count, &[])
+}
+
+/// `inspect --count COUNT --json --config CONFIG` with `extra` arguments, one row per example.
+fn inspect_with(config: &Path, count: usize, extra: &[&std::ffi::OsStr]) -> Vec<serde_json::Value> {
     let o = bin()
-        .args([
-            "inspect",
-            "--count",
-            &count.to_string(),
-            "--json",
-            "--config",
-        ])
+        .args(["inspect", "--count", &count.to_string(), "--json"])
+        .args(extra)
+        .arg("--config")
         .arg(config)
         .output()
         .unwrap();
@@ -272,19 +273,7 @@ max_steps = 1
 
     // --images: each example's picture, its target's point drawn where the target says.
     let pics = dir.path().join("pictures");
-    let o = bin()
-        .args(["inspect", "--count", "4", "--json", "--images"])
-        .arg(&pics)
-        .arg("--config")
-        .arg(&config)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 4);
+    let rows = inspect_with(&config, 4, &["--images".as_ref(), pics.as_os_str()]);
     for r in &rows {
         let path = r["picture"].as_str().expect("a picture per loaded example");
         let pic = graspmolmo_data::RgbImage::open(Path::new(path)).unwrap();

@@ -112,29 +112,20 @@ pub fn read_mask(path: &Path, depth: &DepthImage, cloud: &PointCloud) -> anyhow:
         })
 }
 
-/// Runs the proposer with a spinner-free log line and the timing.
+/// Runs the proposer (which logs what it proposed and how long it took).
 pub fn propose(
     proposer: &ContactGraspNetProposer,
     cloud: &PointCloud,
     pose: Option<&WorldFromCamera>,
     mask: Option<&[bool]>,
 ) -> anyhow::Result<ProposalRun> {
-    let t = Instant::now();
-    let run = proposer
+    Ok(proposer
         .run(&ProposerScene {
             cloud,
             world_from_camera: pose,
             mask,
         })
-        .map_err(InferError::from)?;
-    tracing::info!(
-        "proposed {} grasps from {} points in {:.2} s ({} removed by the collision filter)",
-        run.proposals.len(),
-        run.points_used,
-        t.elapsed().as_secs_f64(),
-        run.collisions_removed
-    );
-    Ok(run)
+        .map_err(InferError::from)?)
 }
 
 /// The poses as a [K, 4, 4] f64 `.npy`.
