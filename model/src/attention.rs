@@ -8,8 +8,9 @@ use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
+use crate::autograd::differentiable;
 use crate::dense::{batched_matmul, bf16_kernels, matmul, Bf16Kernels};
-use crate::ops::{contiguous_f32, differentiable, softmax_last};
+use crate::ops::{contiguous_f32, softmax_last};
 use crate::simd::{exp, f32_to_bf16, kernel, max, sum_map};
 
 /// Most bytes of f32 scores one block of query rows computes at once (all heads together).

@@ -16,7 +16,7 @@ type OpResult = candle_core::Result<(CpuStorage, Shape)>;
 const CHUNK: usize = 1 << 14;
 
 fn applies(x: &Tensor) -> bool {
-    x.dtype() == DType::BF16 && x.device().is_cpu() && !crate::ops::differentiable()
+    x.dtype() == DType::BF16 && x.device().is_cpu() && !crate::autograd::differentiable()
 }
 
 pub(crate) fn data<'a>(

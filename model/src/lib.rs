@@ -6,6 +6,7 @@
 
 mod alloc;
 mod attention;
+mod autograd;
 mod bf16_ops;
 pub mod contact_graspnet;
 mod dense;
@@ -23,12 +24,12 @@ mod simd;
 pub use alloc::{
     collect_freed_memory, keep_freed_memory, peak_rss_bytes, purge_freed_memory_after,
 };
+pub use autograd::AutogradScope;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
 pub use dense::{bf16_kernels, Bf16Kernels};
 pub use error::ModelError;
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig, MID_CONFIG};
-pub use ops::AutogradScope;
 pub use quantized::{DecoderWeights, Quantization, WeightFormat};
 
 pub type Result<T> = std::result::Result<T, ModelError>;

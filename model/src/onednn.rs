@@ -132,7 +132,7 @@ pub(crate) fn linear(
         && w.dtype() == dtype
         && b.is_none_or(|b| b.dtype() == dtype)
         && x.device().is_cpu()
-        && !crate::ops::differentiable()
+        && !crate::autograd::differentiable()
         && enabled();
     if !applies {
         return Ok(None);
@@ -308,7 +308,7 @@ pub(crate) fn batched_matmul(
         && a.dim(0)? == b.dim(0)?
         && a.dim(2)? == b.dim(1)?
         && a.dim(1)? >= MIN_BATCHED_ROWS
-        && !crate::ops::differentiable()
+        && !crate::autograd::differentiable()
         && enabled();
     if !applies {
         return Ok(None);

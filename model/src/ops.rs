@@ -1,44 +1,16 @@
 //! The fused CPU kernels (candle custom ops) of both networks: Molmo's softmax with a backward
-//! pass and CLIP's quick_gelu, Contact-GraspNet's MLP epilogue, and the autograd switch that
-//! picks differentiable ops for training. Each op runs on contiguous f32 CPU tensors, in
-//! parallel with rayon; callers fall back to composed candle ops elsewhere.
+//! pass and CLIP's quick_gelu, Contact-GraspNet's MLP epilogue. Each op runs on contiguous f32
+//! CPU tensors, in parallel with rayon; callers fall back to composed candle ops elsewhere, and
+//! inside an [`AutogradScope`](crate::autograd::AutogradScope) (training) to the differentiable
+//! ones.
 
 use candle_core::{CpuStorage, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
+use crate::autograd::differentiable;
 use crate::simd::{exp, kernel, max, sum_map};
 
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
-
-thread_local! {
-    static DIFFERENTIABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// While alive, Molmo forwards on this thread use ops that have a backward pass: candle's fused
-/// softmax, layer norm, RMS norm and rotary kernels have none, so training swaps in the composed
-/// versions (same math, slower). Inference never needs it.
-pub struct AutogradScope {
-    previous: bool,
-}
-
-impl AutogradScope {
-    pub fn enter() -> Self {
-        Self {
-            previous: DIFFERENTIABLE.with(|d| d.replace(true)),
-        }
-    }
-}
-
-impl Drop for AutogradScope {
-    fn drop(&mut self) {
-        DIFFERENTIABLE.with(|d| d.set(self.previous));
-    }
-}
-
-/// True inside an [`AutogradScope`] on this thread.
-pub(crate) fn differentiable() -> bool {
-    DIFFERENTIABLE.with(|d| d.get())
-}
 
 /// The data of a contiguous f32 CPU tensor, or an error naming `what`.
 pub(crate) fn contiguous_f32<'a>(
@@ -71,7 +43,7 @@ fn fused(x: &Tensor) -> bool {
 // Softmax over the last axis, with a backward pass
 // ------------------------------------------------------------------------------------------------
 
-/// Softmax over the last axis: candle's fused kernel, or under [`AutogradScope`] our fused CPU op
+/// Softmax over the last axis: candle's fused kernel, or under [`AutogradScope`](crate::autograd::AutogradScope) our fused CPU op
 /// with a backward pass (the composed ops elsewhere).
 pub(crate) fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
     // Half-precision inputs: exponentials and the row sum in f32 (a bf16 sum over hundreds of

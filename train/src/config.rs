@@ -4,10 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
+use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
 use crate::optim::{Component, GroupConfig};
-use crate::trainer::FreezeSpec;
 use crate::{Result, TrainError};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,10 +49,7 @@ fn lora_alpha() -> f64 {
     32.0
 }
 fn lora_targets() -> Vec<String> {
-    crate::plan::LORA_TARGETS
-        .iter()
-        .map(|s| s.to_string())
-        .collect()
+    LORA_TARGETS.iter().map(|s| s.to_string()).collect()
 }
 
 /// Where the starting weights come from.
@@ -284,7 +281,7 @@ pub struct RunSettings {
     pub max_consecutive_skips: usize,
     /// `auto` (bf16 compute with f32 master weights on a GPU, f32 on the CPU), `f32` or `bf16`.
     #[serde(default)]
-    pub precision: crate::trainer::Precision,
+    pub precision: Precision,
     /// Shard the Adam moments over the ranks of a distributed run (ZeRO-1).
     #[serde(default)]
     pub zero1: bool,
@@ -571,5 +568,73 @@ max_steps = 3
             RunConfig::from_toml(&MINIMAL.replace("max_steps = 3", "max_steps = 3\nmax_stepz = 4"))
                 .unwrap_err();
         assert!(err.to_string().contains("max_stepz"), "{err}");
+    }
+}
+
+/// Linear layers LoRA adapts by default: the decoder's attention and MLP projections.
+pub const LORA_TARGETS: [&str; 4] = ["att_proj", "attn_out", "ff_proj", "ff_out"];
+
+/// Which tensors are not trained.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FreezeSpec {
+    /// Weights whose name contains one of these (default: the base token embedding, as the
+    /// original's `ft_embedding = "lm_head"`).
+    #[serde(default = "default_frozen")]
+    pub names: Vec<String>,
+    /// Whole components: "vit", "connector", "llm".
+    #[serde(default)]
+    pub components: Vec<crate::optim::Component>,
+}
+
+fn default_frozen() -> Vec<String> {
+    vec!["transformer.wte.embedding".into()]
+}
+
+impl Default for FreezeSpec {
+    fn default() -> Self {
+        Self {
+            names: default_frozen(),
+            components: vec![],
+        }
+    }
+}
+
+impl FreezeSpec {
+    /// Nothing frozen (every tensor gets a gradient).
+    pub fn none() -> Self {
+        Self {
+            names: vec![],
+            components: vec![],
+        }
+    }
+
+    pub fn is_frozen(&self, name: &str) -> bool {
+        self.names.iter().any(|n| name.contains(n.as_str()))
+            || self.components.contains(&crate::optim::component_of(name))
+    }
+}
+
+/// Compute precision of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// bf16 compute on a GPU, f32 on the CPU.
+    #[default]
+    Auto,
+    /// Everything in f32.
+    F32,
+    /// Mixed precision: f32 master weights and optimizer state, bf16 forward and backward.
+    Bf16,
+}
+
+impl Precision {
+    /// The compute dtype on `device`.
+    pub fn compute_dtype(self, device: &Device) -> DType {
+        match self {
+            Precision::Auto if device.is_cpu() => DType::F32,
+            Precision::Auto | Precision::Bf16 => DType::BF16,
+            Precision::F32 => DType::F32,
+        }
     }
 }

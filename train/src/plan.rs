@@ -99,8 +99,7 @@ pub struct Plan {
     pub schemes: Vec<Scheme>,
 }
 
-/// Linear layers LoRA adapts by default: the decoder's attention and MLP projections.
-pub const LORA_TARGETS: [&str; 4] = ["att_proj", "attn_out", "ff_proj", "ff_out"];
+pub use crate::config::LORA_TARGETS;
 
 /// The plan of `cfg` on `inputs`.
 pub fn plan(cfg: &RunConfig, inputs: PlanInputs) -> Result<Plan> {

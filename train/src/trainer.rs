@@ -12,51 +12,12 @@ use graspmolmo_model::{AutogradScope, Config, Molmo};
 use graspmolmo_weights::{Checkpoint, SyntheticBackend};
 use serde::{Deserialize, Serialize};
 
+pub use crate::config::{FreezeSpec, Precision};
+
 use crate::batch::TrainExample;
 use crate::optim::{ClipReport, Optimizer};
 use crate::recompute::{DecoderRun, Recompute, VitRun};
 use crate::{Result, TrainError};
-
-/// Which tensors are not trained.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FreezeSpec {
-    /// Weights whose name contains one of these (default: the base token embedding, as the
-    /// original's `ft_embedding = "lm_head"`).
-    #[serde(default = "default_frozen")]
-    pub names: Vec<String>,
-    /// Whole components: "vit", "connector", "llm".
-    #[serde(default)]
-    pub components: Vec<crate::optim::Component>,
-}
-
-fn default_frozen() -> Vec<String> {
-    vec!["transformer.wte.embedding".into()]
-}
-
-impl Default for FreezeSpec {
-    fn default() -> Self {
-        Self {
-            names: default_frozen(),
-            components: vec![],
-        }
-    }
-}
-
-impl FreezeSpec {
-    /// Nothing frozen (every tensor gets a gradient).
-    pub fn none() -> Self {
-        Self {
-            names: vec![],
-            components: vec![],
-        }
-    }
-
-    pub fn is_frozen(&self, name: &str) -> bool {
-        self.names.iter().any(|n| name.contains(n.as_str()))
-            || self.components.contains(&crate::optim::component_of(name))
-    }
-}
 
 /// Molmo with its weights held by name, the trained ones as `Var`s.
 pub struct TrainModel {
@@ -139,30 +100,6 @@ pub fn merge_adapter(w: &Tensor, a: &Tensor, b: &Tensor, scale: f64) -> Result<T
 
 /// Weight name of the output head, which `example_gradients` differentiates itself.
 pub const HEAD_WEIGHT: &str = "model.transformer.ff_out.weight";
-
-/// Compute precision of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    /// bf16 compute on a GPU, f32 on the CPU.
-    #[default]
-    Auto,
-    /// Everything in f32.
-    F32,
-    /// Mixed precision: f32 master weights and optimizer state, bf16 forward and backward.
-    Bf16,
-}
-
-impl Precision {
-    /// The compute dtype on `device`.
-    pub fn compute_dtype(self, device: &Device) -> DType {
-        match self {
-            Precision::Auto if device.is_cpu() => DType::F32,
-            Precision::Auto | Precision::Bf16 => DType::BF16,
-            Precision::F32 => DType::F32,
-        }
-    }
-}
 
 impl std::fmt::Debug for TrainModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

@@ -8,7 +8,7 @@ use crate::attention::{attention, Causal};
 use crate::bf16_ops;
 
 use super::config::*;
-use crate::ops::differentiable;
+use crate::autograd::differentiable;
 use crate::quantized::{DecoderWeights, Proj};
 
 /// Molmo's RMSNorm: normalise in f32, cast back, then scale by the weight.

@@ -9,7 +9,8 @@ use crate::attention::attention;
 use crate::dense::{dense, dense_no_bias, Dense};
 
 use super::config::*;
-use crate::ops::{differentiable, quick_gelu};
+use crate::autograd::differentiable;
+use crate::ops::quick_gelu;
 use crate::{ModelError, Result};
 
 /// LayerNorm with weight and bias, computed in f32 whatever the activation dtype.
