@@ -14,6 +14,16 @@ use super::mesh::{add, length, scale, sub, MeshCollider, V3};
 use crate::hand::PALM_DEPTH;
 use crate::{DataError, Result};
 
+/// The thin gripper marker of §1.2 (`create_gripper_marker`): four cylinders (ends, grasp
+/// frame) of radius [`MARKER_RADIUS`].
+pub const MARKER_SEGMENTS: [(V3, V3); 4] = [
+    ([0.0, 0.0, 0.0], [0.0, 0.0, 0.066]),
+    ([-0.041, 0.0, 0.066], [0.041, 0.0, 0.066]),
+    ([0.041, 0.0, 0.066], [0.041, 0.0, 0.11217]),
+    ([-0.041, 0.0, 0.066], [-0.041, 0.0, 0.11217]),
+];
+pub const MARKER_RADIUS: f64 = 0.002;
+
 /// The grasp point ray: from the palm point along the approach, hits closer than this count.
 pub const GRASP_POINT_REACH: f64 = 0.112 - PALM_DEPTH;
 /// Grasps per object chosen for annotation (`--n-grasps` of §5.1).
@@ -166,7 +176,6 @@ pub fn annotation_json(asset: &ProceduralAsset, grasp: &AntipodalGrasp, grasp_id
 /// clear of the plane the object rests on in its upright pose (scenes place objects upright, so
 /// the others can never pass their collision test), topped up from the rest when too few.
 fn annotation_choice(asset: &ProceduralAsset, grasps: &[AntipodalGrasp]) -> Vec<usize> {
-    use super::scene::{MARKER_RADIUS, MARKER_SEGMENTS};
     let floor = asset.mesh.bounds().0[2];
     let (clear, rest): (Vec<usize>, Vec<usize>) = (0..grasps.len()).partition(|&i| {
         MARKER_SEGMENTS
@@ -258,10 +267,10 @@ pub fn write_library(
         }
         out.push(obj);
     }
-    let tasks = super::pipeline::builtin_tasks(assets);
+    let tasks = super::tasks::builtin_tasks(assets);
     write(
         &root.join("tasks.json"),
-        super::pipeline::tasks_json(&tasks).as_bytes(),
+        super::tasks::tasks_json(&tasks).as_bytes(),
     )?;
     Ok(out)
 }

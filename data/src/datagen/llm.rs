@@ -9,7 +9,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use super::pipeline::{AnnotatedLibrary, MatchSets, Tasks};
+use super::tasks::{AnnotatedLibrary, MatchSets, Tasks};
 use crate::{DataError, Result};
 
 /// Where and how to ask.

@@ -2,7 +2,8 @@
 //! with named parts and grasp descriptions ([`assets`], on [`mesh`]), our antipodal grasp sampler
 //! checked against the Franka hand ([`antipodal`]), the processed asset library in ACRONYM's
 //! format ([`acronym`]) and its reader ([`library`]), scene composition with the view rules ([`scene`]), headless rendering
-//! ([`render`]) into observation HDF5s ([`obs`]), LLM task matching ([`llm`]) and the whole run
+//! ([`render`]) into observation HDF5s ([`obs`]), the tasks and match sets ([`tasks`]), LLM task
+//! matching ([`llm`]) and the whole run
 //! with packaging into the Hugging Face layout ([`pipeline`]).
 
 pub mod acronym;
@@ -15,3 +16,4 @@ pub mod obs;
 pub mod pipeline;
 pub mod render;
 pub mod scene;
+pub mod tasks;

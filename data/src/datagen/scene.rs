@@ -8,7 +8,7 @@ use parry3d::math::{Isometry, Point, Vector};
 use parry3d::na::{Translation3, UnitQuaternion};
 use parry3d::shape::{ConvexPolyhedron, Cylinder};
 
-use super::acronym::{object_description, LibraryObject};
+use super::acronym::{object_description, LibraryObject, MARKER_RADIUS, MARKER_SEGMENTS};
 use super::antipodal::ObjectFromGrasp;
 use super::assets::ProceduralAsset;
 use super::mesh::{rotate, rotation_about, MeshCollider, PartMesh, Rotation, V3};
@@ -224,15 +224,6 @@ pub const GRASP_LOCAL_POINTS: [V3; 5] = [
     [-0.041, 0.0, 0.066],
 ];
 
-/// The thin gripper marker of §1.2 (`create_gripper_marker`): four cylinders (ends, grasp
-/// frame) of radius [`MARKER_RADIUS`].
-pub const MARKER_SEGMENTS: [(V3, V3); 4] = [
-    ([0.0, 0.0, 0.0], [0.0, 0.0, 0.066]),
-    ([-0.041, 0.0, 0.066], [0.041, 0.0, 0.066]),
-    ([0.041, 0.0, 0.066], [0.041, 0.0, 0.11217]),
-    ([-0.041, 0.0, 0.066], [-0.041, 0.0, 0.11217]),
-];
-pub const MARKER_RADIUS: f64 = 0.002;
 /// Occlusion tolerance of §5.5 step 5.
 pub const VISIBILITY_EPS: f64 = 1e-5;
 /// Clearance between the table top and a placed object.
