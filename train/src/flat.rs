@@ -11,7 +11,7 @@ use std::ops::Range;
 use candle_core::{backprop::GradStore, DType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::optim::{ClipReport, Component, GroupConfig, Param};
+use crate::groups::{ClipReport, Component, GroupConfig, Param};
 use crate::{Result, TrainError};
 
 /// Elements per chunk of the canonical gradient norm (shards are multiples of it).

@@ -13,6 +13,7 @@ pub mod data;
 pub mod dist;
 mod error;
 pub mod flat;
+pub mod groups;
 pub mod images;
 pub mod inspect;
 pub mod optim;
