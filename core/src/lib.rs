@@ -5,6 +5,7 @@
 //! files (`npy`), the point syntax of Molmo and GraspMolmo answers (`points`), Molmo's tokenizer
 //! (`tokenizer`), prompt templates and training tokens (`prompt`), the exact Molmo image
 //! preprocessing (`preprocess`), Molmo's data formatter (`formatter`), atomic writes (`fsutil`),
+//! content hashes (`hash`),
 //! the seeded generator (`rng`), the built-in sample scene (`sample_scene`), the binaries' logging
 //! setup (`logging`), and the errors of all of them (`error`).
 
@@ -16,6 +17,7 @@ pub mod fsutil;
 pub mod geometry;
 pub mod grasp_points;
 pub mod hand;
+pub mod hash;
 pub mod image;
 pub mod logging;
 pub mod npy;

@@ -10,17 +10,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use sha2::{Digest, Sha256};
-
 use crate::{Result, TrainError};
 
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex(&Sha256::digest(bytes))
-}
+pub use graspmolmo_data::hash::sha256_hex;
 
 /// Where the image of content hash `sha` lives.
 pub fn content_path(cache: &Path, sha: &str) -> PathBuf {

@@ -39,7 +39,6 @@ pub fn inspect(cfg: &RunConfig, count: usize, pictures: Option<&Path>) -> Result
     if let Some(dir) = pictures {
         std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
     }
-    use sha2::Digest;
     let sources = build_sources(cfg)?;
     let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
     let weights = crate::data::mixture_weights(&cfg.data, &lens)?;
@@ -71,10 +70,7 @@ pub fn inspect(cfg: &RunConfig, count: usize, pictures: Option<&Path>) -> Result
                     target: m.map(|m| m.target.clone()).unwrap_or_default(),
                     width: img.width,
                     height: img.height,
-                    rgb_sha256: sha2::Sha256::digest(&img.data)
-                        .iter()
-                        .map(|b| format!("{b:02x}"))
-                        .collect(),
+                    rgb_sha256: graspmolmo_data::hash::sha256_hex(&img.data),
                     error: None,
                     picture,
                 }

@@ -64,13 +64,7 @@ fn inspect_with(config: &Path, count: usize, extra: &[&std::ffi::OsStr]) -> Vec<
     rows
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+use graspmolmo_data::hash::sha256_hex;
 
 #[test]
 fn inspect_shows_the_index_samples_and_a_short_run_trains_on_them() {

@@ -104,11 +104,7 @@ pub fn download_to(
         });
     }
     if let Some(want) = sha256 {
-        let found: String = hasher
-            .finalize()
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
+        let found = graspmolmo_core::hash::hex(&hasher.finalize());
         if found != want {
             let _ = std::fs::remove_file(&tmp);
             return Err(WeightsError::Checksum {
