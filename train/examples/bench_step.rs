@@ -13,7 +13,8 @@ use graspmolmo_data::{Processor, RgbImage};
 use graspmolmo_train::batch::tokenize_with;
 use graspmolmo_train::data::{Example, ImageSource, Message};
 use graspmolmo_train::optim::Optimizer;
-use graspmolmo_train::trainer::{batch_gradients, train_step, FreezeSpec, TrainModel};
+use graspmolmo_train::parallel::train_step;
+use graspmolmo_train::trainer::{batch_gradients, FreezeSpec, TrainModel};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

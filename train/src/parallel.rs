@@ -208,3 +208,20 @@ impl DataParallel {
         Ok(report)
     }
 }
+
+/// Gradients, clipping and one AdamW step over `batch`, in one process.
+pub fn train_step(
+    model: &TrainModel,
+    optimizer: &mut Optimizer,
+    batch: &[TrainExample],
+    z_loss_scale: f64,
+) -> Result<StepReport> {
+    let n_sources = batch.iter().map(|e| e.source + 1).max().unwrap_or(0);
+    DataParallel::new(Box::new(crate::dist::SingleProcess), false, optimizer).step(
+        model,
+        optimizer,
+        batch,
+        n_sources,
+        z_loss_scale,
+    )
+}

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::config::{FreezeSpec, Precision};
 
 use crate::batch::TrainExample;
-use crate::optim::{ClipReport, Optimizer};
+use crate::optim::ClipReport;
 use crate::recompute::{DecoderRun, Recompute, VitRun};
 use crate::{Result, TrainError};
 
@@ -720,23 +720,6 @@ pub fn batch_gradients(
         grads.ok_or_else(|| TrainError::Config("empty batch".into()))?,
         report,
     ))
-}
-
-/// Gradients, clipping and one AdamW step over `batch`, in one process.
-pub fn train_step(
-    model: &TrainModel,
-    optimizer: &mut Optimizer,
-    batch: &[TrainExample],
-    z_loss_scale: f64,
-) -> Result<StepReport> {
-    let n_sources = batch.iter().map(|e| e.source + 1).max().unwrap_or(0);
-    crate::parallel::DataParallel::new(Box::new(crate::dist::SingleProcess), false, optimizer).step(
-        model,
-        optimizer,
-        batch,
-        n_sources,
-        z_loss_scale,
-    )
 }
 
 #[cfg(test)]
