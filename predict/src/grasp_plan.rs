@@ -16,28 +16,20 @@ pub fn chosen_grasp(
     prediction: &serde_json::Value,
     source: &str,
 ) -> Result<Isometry3<f64>, InferError> {
-    #[derive(serde::Deserialize)]
-    #[serde(untagged)]
-    enum Predictions {
-        Many(Vec<Prediction>),
-        One(Box<Prediction>),
-    }
     let bad = |why: String| InferError::Argument {
         what: "prediction",
         why: format!("{source}: {why}"),
     };
-    let read = Predictions::deserialize(prediction).map_err(|e| {
+    // A list (several tasks): its first prediction, the only one read.
+    let first = match prediction {
+        serde_json::Value::Array(v) => v.first().ok_or_else(|| bad("an empty list".into()))?,
+        v => v,
+    };
+    let p = Prediction::deserialize(first).map_err(|e| {
         bad(format!(
             "not a prediction of `graspmolmo predict --json`: {e}"
         ))
     })?;
-    let p = match read {
-        Predictions::Many(v) => v
-            .into_iter()
-            .next()
-            .ok_or_else(|| bad("an empty list".into()))?,
-        Predictions::One(p) => *p,
-    };
     match p.outcome {
         Outcome::Chosen { pose, .. } => {
             isometry(&pose, "chosen grasp pose").map_err(|e| bad(e.to_string()))
