@@ -1,5 +1,5 @@
 //! The autograd switch: inside an [`AutogradScope`] Molmo's forwards on this thread use ops with
-//! a backward pass (training); outside, the fused inference kernels of `ops`, `bf16_ops` and
+//! a backward pass (training); outside, the fused inference kernels of `ops` and
 //! `onednn`, which have none.
 
 thread_local! {

@@ -7,7 +7,6 @@
 mod alloc;
 mod attention;
 mod autograd;
-mod bf16_ops;
 pub mod contact_graspnet;
 mod dense;
 pub mod error;

@@ -1,14 +1,19 @@
-//! The fused CPU kernels (candle custom ops) of both networks: Molmo's softmax with a backward
-//! pass and CLIP's quick_gelu, Contact-GraspNet's MLP epilogue. Each op runs on contiguous f32
-//! CPU tensors, in parallel with rayon; callers fall back to composed candle ops elsewhere, and
-//! inside an [`AutogradScope`](crate::autograd::AutogradScope) (training) to the differentiable
-//! ones.
+//! The fused CPU kernels (candle custom ops) of both networks, one op type per operation with
+//! its dtype dispatch inside `cpu_fwd` (as candle-nn's `ops.rs`): Molmo's softmax (f32, with a
+//! backward pass), CLIP's quick_gelu (f32 with a backward pass, bf16), the residual add (f32,
+//! bf16), SwiGLU and the projector's silu product, the decoder's RMS norm (bf16),
+//! Contact-GraspNet's MLP epilogue (f32). Each runs on contiguous CPU tensors, rows in parallel
+//! with rayon; the entry functions fall back to candle's composed ops elsewhere (other dtypes and
+//! devices), and inside an [`AutogradScope`](crate::autograd::AutogradScope) (training) to the
+//! differentiable ones. The bf16 kernels read bf16, compute in f32 and round as candle's composed
+//! bf16 ops round (docs/models.md, "bf16").
 
-use candle_core::{CpuStorage, DType, Layout, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, D};
+use half::bf16;
 use rayon::prelude::*;
 
 use crate::autograd::differentiable;
-use crate::simd::{exp, kernel, max, sum_map};
+use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map};
 
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
 
@@ -22,6 +27,47 @@ pub(crate) fn contiguous_f32<'a>(
         (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
         _ => candle_core::bail!("{what} must be a contiguous f32 tensor"),
     }
+}
+
+/// The data of a contiguous bf16 CPU tensor, or an error naming `what`.
+fn contiguous_bf16<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [bf16]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::BF16(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("{what} must be a contiguous bf16 tensor"),
+    }
+}
+
+/// Elements per parallel task of the element-wise kernels.
+const CHUNK: usize = 1 << 14;
+
+/// `f(out, x)` over parallel chunks of one input.
+fn map1<T: Copy + Default + Send + Sync>(x: &[T], f: impl Fn(&mut [T], &[T]) + Sync) -> Vec<T> {
+    let mut out = vec![T::default(); x.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(o, x)| f(o, x));
+    out
+}
+
+/// `f(out, a, b)` over parallel chunks of two inputs of one length.
+fn map2<T: Copy + Default + Send + Sync>(
+    a: &[T],
+    b: &[T],
+    what: &str,
+    f: impl Fn(&mut [T], &[T], &[T]) + Sync,
+) -> candle_core::Result<Vec<T>> {
+    if a.len() != b.len() {
+        candle_core::bail!("{what} of {} and {} elements", a.len(), b.len());
+    }
+    let mut out = vec![T::default(); a.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+        .for_each(|(o, (a, b))| f(o, a, b));
+    Ok(out)
 }
 
 /// A contiguous f32 tensor's data and its last dimension (the row length).
@@ -136,16 +182,15 @@ impl candle_core::CustomOp2 for SoftmaxLastBwd {
 // quick_gelu
 // ------------------------------------------------------------------------------------------------
 
-/// `x * sigmoid(1.702 x)`, CLIP's activation. On CPU f32 one fused, parallel pass (the composed
-/// ops would make three passes, one of them single-threaded); elsewhere the composed ops.
+/// `x * sigmoid(1.702 x)`, CLIP's activation. On the CPU one fused, parallel pass (the composed
+/// ops would make three passes, one of them single-threaded): f32 with a backward pass, bf16
+/// outside training; the composed ops elsewhere.
 pub(crate) fn quick_gelu(x: &Tensor) -> candle_core::Result<Tensor> {
-    if let Some(y) = crate::bf16_ops::quick_gelu(x)? {
-        return Ok(y);
-    }
-    if fused(x) {
-        x.contiguous()?.apply_op1(QuickGelu)
-    } else {
-        x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+    let cpu = x.device().is_cpu();
+    match x.dtype() {
+        DType::F32 if cpu => x.contiguous()?.apply_op1(QuickGelu),
+        DType::BF16 if cpu && !differentiable() => x.contiguous()?.apply_op1_no_bwd(&QuickGelu),
+        _ => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
     }
 }
 
@@ -159,18 +204,41 @@ kernel! {
     }
 }
 
-impl candle_core::CustomOp1 for QuickGelu {
+kernel! {
+    fn quick_gelu_rows_bf16(o: &mut [bf16], x: &[bf16]) {
+        // Rounded after each step as candle's composed bf16 ops round (`x * 1.702` with the
+        // constant in bf16, then `1 / (exp(-t) + 1)`, then the product), so that the fused
+        // kernel gives the composed ops' results up to `exp`'s last bits.
+        let c = f32_of(bf16_of(1.702));
+        for (o, &x) in o.iter_mut().zip(x) {
+            let x = f32_of(x);
+            let t = f32_of(bf16_of(x * c));
+            let e = f32_of(bf16_of(exp(-t)));
+            let d = f32_of(bf16_of(e + 1.0));
+            let s = f32_of(bf16_of(1.0 / d));
+            *o = bf16_of(x * s);
+        }
+    }
+}
+
+impl CustomOp1 for QuickGelu {
     fn name(&self) -> &'static str {
         "quick-gelu"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> OpResult {
-        let src = contiguous_f32(storage, layout, "quick-gelu input")?;
-        let mut dst = vec![0f32; src.len()];
-        dst.par_chunks_mut(1 << 14)
-            .zip(src.par_chunks(1 << 14))
-            .for_each(|(d, s)| quick_gelu_rows(d, s));
-        Ok((CpuStorage::F32(dst), layout.shape().clone()))
+        let out = match storage {
+            CpuStorage::F32(_) => CpuStorage::F32(map1(
+                contiguous_f32(storage, layout, "quick-gelu input")?,
+                quick_gelu_rows,
+            )),
+            CpuStorage::BF16(_) => CpuStorage::BF16(map1(
+                contiguous_bf16(storage, layout, "quick-gelu input")?,
+                quick_gelu_rows_bf16,
+            )),
+            _ => candle_core::bail!("quick-gelu input must be f32 or bf16"),
+        };
+        Ok((out, layout.shape().clone()))
     }
 
     fn bwd(
@@ -190,56 +258,121 @@ impl candle_core::CustomOp1 for QuickGelu {
 // Residual add
 // ------------------------------------------------------------------------------------------------
 
-/// `a + b` of two tensors of one shape (a residual connection): for bf16 and f32 on the CPU one
+/// `a + b` of two tensors of one shape (a residual connection): for f32 and bf16 on the CPU one
 /// parallel pass (candle's add of contiguous tensors is single-threaded), bit-identical to
 /// candle's; the composed op elsewhere and while gradients are recorded.
 pub(crate) fn residual_add(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    if a.dtype() == DType::BF16 {
-        return crate::bf16_ops::add(a, b);
-    }
-    if fused(a) && b.dtype() == DType::F32 && a.dims() == b.dims() && !differentiable() {
-        let add = Zip2 {
-            name: "f32-add",
-            row: add_row,
-        };
-        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &add);
+    let fused = a.device().is_cpu()
+        && matches!(a.dtype(), DType::F32 | DType::BF16)
+        && b.dtype() == a.dtype()
+        && a.dims() == b.dims()
+        && !differentiable();
+    if fused {
+        return a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &Add);
     }
     a + b
 }
 
-/// An element-wise op of two contiguous f32 tensors of one length: `row(out, a, b)` over
-/// parallel chunks.
-struct Zip2 {
-    name: &'static str,
-    row: fn(&mut [f32], &[f32], &[f32]),
-}
-
-impl candle_core::CustomOp2 for Zip2 {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
-        let (a, b) = (
-            contiguous_f32(s1, l1, "first input")?,
-            contiguous_f32(s2, l2, "second input")?,
-        );
-        if a.len() != b.len() {
-            candle_core::bail!("{} of {} and {} elements", self.name, a.len(), b.len());
-        }
-        let mut out = vec![0f32; a.len()];
-        out.par_chunks_mut(1 << 14)
-            .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
-            .for_each(|(o, (a, b))| (self.row)(o, a, b));
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
-}
+struct Add;
 
 kernel! {
     fn add_row(o: &mut [f32], a: &[f32], b: &[f32]) {
         for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
             *o = a + b;
         }
+    }
+}
+
+kernel! {
+    fn add_row_bf16(o: &mut [bf16], a: &[bf16], b: &[bf16]) {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = bf16_of(f32_of(a) + f32_of(b));
+        }
+    }
+}
+
+impl CustomOp2 for Add {
+    fn name(&self) -> &'static str {
+        "residual-add"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let out = match (s1, s2) {
+            (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(map2(
+                contiguous_f32(s1, l1, "add lhs")?,
+                contiguous_f32(s2, l2, "add rhs")?,
+                "add",
+                add_row,
+            )?),
+            (CpuStorage::BF16(_), CpuStorage::BF16(_)) => CpuStorage::BF16(map2(
+                contiguous_bf16(s1, l1, "add lhs")?,
+                contiguous_bf16(s2, l2, "add rhs")?,
+                "add",
+                add_row_bf16,
+            )?),
+            _ => candle_core::bail!("add inputs must both be f32 or both bf16"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// RMS norm
+// ------------------------------------------------------------------------------------------------
+
+/// RMS norm of bf16 rows with a bf16 weight on the CPU, rounded as the reference does: the
+/// normalised row in f32, cast to bf16, then multiplied by the weight in bf16. `None` where it
+/// does not apply (other dtypes and devices, training): the caller's composed ops.
+pub(crate) fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> candle_core::Result<Option<Tensor>> {
+    let fused = x.device().is_cpu()
+        && x.dtype() == DType::BF16
+        && w.dtype() == DType::BF16
+        && !differentiable()
+        && w.dims1()? == x.dim(D::Minus1)?;
+    if !fused {
+        return Ok(None);
+    }
+    x.contiguous()?
+        .apply_op2_no_bwd(&w.contiguous()?, &RmsNorm { eps: eps as f32 })
+        .map(Some)
+}
+
+struct RmsNorm {
+    eps: f32,
+}
+
+kernel! {
+    fn rms_row_bf16(o: &mut [bf16], x: &[bf16], w: &[bf16], eps: f32) {
+        let ms = x.iter().map(|&v| f32_of(v) * f32_of(v)).sum::<f32>() / x.len().max(1) as f32;
+        let denom = (ms + eps).sqrt();
+        for ((o, &x), &w) in o.iter_mut().zip(x).zip(w) {
+            let normed = f32_of(bf16_of(f32_of(x) / denom));
+            *o = bf16_of(normed * f32_of(w));
+        }
+    }
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "rms-norm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let out = match (s1, s2) {
+            (CpuStorage::BF16(_), CpuStorage::BF16(_)) => {
+                let x = contiguous_bf16(s1, l1, "rms_norm input")?;
+                let w = contiguous_bf16(s2, l2, "rms_norm weight")?;
+                let d = w.len().max(1);
+                let mut out = vec![bf16::ZERO; x.len()];
+                let eps = self.eps;
+                out.par_chunks_mut(d)
+                    .zip(x.par_chunks(d))
+                    .for_each(|(o, x)| rms_row_bf16(o, x, w, eps));
+                CpuStorage::BF16(out)
+            }
+            _ => candle_core::bail!("rms-norm runs on bf16 (f32 takes candle's composed ops)"),
+        };
+        Ok((out, l1.shape().clone()))
     }
 }
 
@@ -265,13 +398,32 @@ pub(crate) fn swiglu(u: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
 /// the CPU in f32 as [`swiglu`], composed elsewhere.
 pub(crate) fn silu_mul(gate: &Tensor, up: &Tensor) -> candle_core::Result<Tensor> {
     if fused(gate) && up.dtype() == DType::F32 && gate.dims() == up.dims() && !differentiable() {
-        let op = Zip2 {
-            name: "silu-mul",
-            row: silu_mul_row,
-        };
-        return gate.contiguous()?.apply_op2_no_bwd(&up.contiguous()?, &op);
+        return gate
+            .contiguous()?
+            .apply_op2_no_bwd(&up.contiguous()?, &SiluMul);
     }
     candle_nn::ops::silu(gate)? * up
+}
+
+struct SiluMul;
+
+impl CustomOp2 for SiluMul {
+    fn name(&self) -> &'static str {
+        "silu-mul"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let out = match (s1, s2) {
+            (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(map2(
+                contiguous_f32(s1, l1, "silu-mul gate")?,
+                contiguous_f32(s2, l2, "silu-mul factor")?,
+                "silu-mul",
+                silu_mul_row,
+            )?),
+            _ => candle_core::bail!("silu-mul inputs must be f32"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
 }
 
 struct SwiGlu {
@@ -292,9 +444,9 @@ impl candle_core::CustomOp1 for SwiGlu {
                 |o, up, gate| silu_mul_row(o, gate, up),
             )),
             CpuStorage::BF16(_) => CpuStorage::BF16(halves(
-                crate::bf16_ops::data(storage, layout, "swiglu input")?,
+                contiguous_bf16(storage, layout, "swiglu input")?,
                 h,
-                crate::bf16_ops::swiglu_row,
+                swiglu_row_bf16,
             )),
             _ => candle_core::bail!("swiglu input must be f32 or bf16"),
         };
@@ -320,6 +472,18 @@ fn halves<T: Copy + Default + Send + Sync>(
             row(o, up, gate)
         });
     out
+}
+
+kernel! {
+    /// As candle's composed bf16 ops round: `g / (1 + exp(-g))` step by step, then the product.
+    fn swiglu_row_bf16(o: &mut [bf16], up: &[bf16], gate: &[bf16]) {
+        for ((o, &up), &g) in o.iter_mut().zip(up).zip(gate) {
+            let g = f32_of(g);
+            let e = f32_of(bf16_of(exp(-g)));
+            let silu = f32_of(bf16_of(g / f32_of(bf16_of(1.0 + e))));
+            *o = bf16_of(silu * f32_of(up));
+        }
+    }
 }
 
 kernel! {
@@ -482,5 +646,77 @@ mod swiglu_tests {
                 .unwrap(),
             0.0
         );
+    }
+}
+
+#[cfg(test)]
+mod bf16_tests {
+    use super::*;
+
+    fn values(len: usize, scale: f32, seed: u64) -> Tensor {
+        crate::simd::seeded(&[len], scale, seed)
+    }
+
+    use crate::simd::max_abs_diff;
+
+    /// The residual add rounds as candle's bf16 add does: bit-identical.
+    #[test]
+    fn add_equals_candles_bf16_add() {
+        let (a, b) = (values(3 * 1000, 4.0, 1), values(3 * 1000, 4.0, 2));
+        let (a, b) = (a.reshape((3, 1000)).unwrap(), b.reshape((3, 1000)).unwrap());
+        assert_eq!(
+            max_abs_diff(&residual_add(&a, &b).unwrap(), &(&a + &b).unwrap()),
+            0.0
+        );
+    }
+
+    /// The fused activations and norm against the composed candle ops in bf16: within one or
+    /// two bf16 roundings (the composed ops round after each step; the fused ones once).
+    #[test]
+    fn fused_kernels_match_the_composed_ops() {
+        let h = 96;
+        let u = values(4 * 2 * h, 3.0, 3).reshape((4, 2 * h)).unwrap();
+        let composed = (candle_nn::ops::silu(&u.narrow(1, h, h).unwrap()).unwrap()
+            * u.narrow(1, 0, h).unwrap())
+        .unwrap();
+        let fused = crate::ops::swiglu(&u, h).unwrap();
+        assert_eq!(fused.dims(), &[4, h]);
+        // Outputs up to |3 * 3|: two bf16 roundings at that size are below 0.08.
+        assert!(max_abs_diff(&fused, &composed) < 0.08);
+
+        let x = values(4 * 256, 3.0, 4).reshape((4, 256)).unwrap();
+        let composed = (&x * candle_nn::ops::sigmoid(&(&x * 1.702).unwrap()).unwrap()).unwrap();
+        let fused = quick_gelu(&x).unwrap();
+        assert_eq!(fused.dtype(), DType::BF16);
+        assert!(max_abs_diff(&fused, &composed) < 0.05);
+
+        let w = values(256, 2.0, 5);
+        let xf = x.to_dtype(DType::F32).unwrap();
+        let ms = xf.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+        let composed = xf
+            .broadcast_div(&(ms + 1e-6).unwrap().sqrt().unwrap())
+            .unwrap()
+            .to_dtype(DType::BF16)
+            .unwrap()
+            .broadcast_mul(&w)
+            .unwrap();
+        let fused = rms_norm(&x, &w, 1e-6).unwrap().expect("bf16 on the CPU");
+        // Normalised values are ~1 and weights up to 2: one rounding there is below 0.016.
+        assert!(max_abs_diff(&fused, &composed) < 0.02);
+    }
+
+    /// Off the bf16 CPU path the norm defers to the caller's composed ops, and in training the
+    /// bf16 activation is candle's composed one (exactly).
+    #[test]
+    fn other_dtypes_fall_back() {
+        let x = values(8, 1.0, 6).to_dtype(DType::F32).unwrap();
+        let w = values(8, 1.0, 8).to_dtype(DType::F32).unwrap();
+        assert!(rms_norm(&x, &w, 1e-6).unwrap().is_none());
+        let _scope = crate::AutogradScope::enter();
+        let b = values(8, 1.0, 7);
+        let composed = (&b * candle_nn::ops::sigmoid(&(&b * 1.702).unwrap()).unwrap()).unwrap();
+        assert_eq!(max_abs_diff(&quick_gelu(&b).unwrap(), &composed), 0.0);
+        let bw = values(8, 1.0, 9);
+        assert!(rms_norm(&b, &bw, 1e-6).unwrap().is_none());
     }
 }

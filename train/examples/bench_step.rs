@@ -12,8 +12,8 @@ use std::time::Instant;
 use graspmolmo_data::{Processor, RgbImage};
 use graspmolmo_train::batch::tokenize_with;
 use graspmolmo_train::data::{Example, ImageSource, Message};
+use graspmolmo_train::dist::parallel::train_step;
 use graspmolmo_train::optim::Optimizer;
-use graspmolmo_train::parallel::train_step;
 use graspmolmo_train::trainer::{batch_gradients, FreezeSpec, TrainModel};
 
 #[global_allocator]

@@ -11,10 +11,10 @@
 
 use anyhow::Context;
 use candle_core::Device;
-use graspmolmo_train::config::RunConfig;
+use graspmolmo_train::config::{RunConfig, SourceKind};
+use graspmolmo_train::data::synthetic::SyntheticPointing;
 use graspmolmo_train::data::{Dataset, Example};
 use graspmolmo_train::run::Run;
-use graspmolmo_train::synthetic::SyntheticPointing;
 
 /// The chosen scenes of a one-shape set.
 struct SamePrompt {
@@ -46,15 +46,18 @@ fn main() -> anyhow::Result<()> {
     cfg.run.checkpoint_every = steps;
     cfg.eval = None;
     cfg.data.sources.truncate(1);
-    cfg.data.sources[0].count = Some(n);
-    let (w, h) = cfg.data.sources[0].image_size.unwrap_or((64, 48));
-    let (rmin, rmax) = cfg.data.sources[0]
+    let SourceKind::SyntheticPointing(c) = &mut cfg.data.sources[0].kind else {
+        anyhow::bail!("the config's first source is not synthetic-pointing");
+    };
+    c.count = n;
+    let (w, h) = c.image_size.unwrap_or((64, 48));
+    let (rmin, rmax) = c
         .shape_radius
-        .unwrap_or(graspmolmo_train::synthetic::DEFAULT_RADIUS);
+        .unwrap_or(graspmolmo_train::data::synthetic::DEFAULT_RADIUS);
     let inner = SyntheticPointing::new("same-prompt", 1, usize::MAX, w, h)
         .with_shapes(1, 1)
         .with_radius(rmin, rmax)
-        .with_background(cfg.data.sources[0].background)
+        .with_background(c.background)
         .with_anonymous(anonymous);
     let indices: Vec<usize> = if anonymous {
         (0..n).collect()

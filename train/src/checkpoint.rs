@@ -108,7 +108,7 @@ pub fn save(
     model: &TrainModel,
     optimizer: &Optimizer,
     state: &TrainerState,
-    par: &crate::parallel::DataParallel,
+    par: &crate::dist::parallel::DataParallel,
 ) -> Result<PathBuf> {
     let comm = par.comm.as_ref();
     let lead = comm.rank() == 0;
@@ -211,7 +211,7 @@ fn write_gathered_weights(
     dir: &Path,
     model: &TrainModel,
     optimizer: &Optimizer,
-    par: &crate::parallel::DataParallel,
+    par: &crate::dist::parallel::DataParallel,
 ) -> Result<()> {
     let index: HashMap<&str, usize> = optimizer
         .params
@@ -261,9 +261,7 @@ fn write_gathered_weights(
     }
 }
 
-/// PEFT's adapter files of a LoRA checkpoint.
-pub const ADAPTER_FILE: &str = "adapter_model.safetensors";
-pub const ADAPTER_CONFIG: &str = "adapter_config.json";
+pub use crate::lora::{ADAPTER_CONFIG, ADAPTER_FILE};
 
 /// The model files of a checkpoint: config, tokenizer and processor files, weights; with LoRA,
 /// the adapters in the PEFT layout instead (the base stays where `model.base` names it).
@@ -314,60 +312,21 @@ fn write_model_files(dir: &Path, files: &ModelConfig, config_json: &str) -> Resu
     Ok(())
 }
 
-/// The saved adapters of a LoRA checkpoint (PEFT names).
-pub fn read_adapters(dir: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
-    let p = dir.join(ADAPTER_FILE);
-    candle_core::safetensors::load(&p, device).map_err(|e| TrainError::Checkpoint {
-        path: p.clone(),
-        reason: format!("{e} (a LoRA run resumes from a LoRA checkpoint)"),
-    })
-}
+pub use crate::lora::read_adapters;
 
 /// Merges a LoRA checkpoint's adapters into its base: a model folder (the base's files with
 /// `W + alpha / r * B A` written into `model.safetensors`) that inference loads as is.
 pub fn merge_lora(base: &Path, adapter_dir: &Path, out: &Path) -> Result<PathBuf> {
-    let cpath = adapter_dir.join(ADAPTER_CONFIG);
-    let text = std::fs::read_to_string(&cpath).map_err(io(&cpath))?;
-    let acfg: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
-            path: cpath.clone(),
-            reason: e.to_string(),
-        })?;
-    let (r, alpha) = match (acfg["r"].as_f64(), acfg["lora_alpha"].as_f64()) {
-        (Some(r), Some(a)) if r > 0.0 => (r, a),
-        _ => {
-            return Err(TrainError::Checkpoint {
-                path: cpath,
-                reason: "needs positive r and lora_alpha".into(),
-            })
-        }
-    };
+    let scale = crate::lora::read_scale(adapter_dir)?;
     let adapters = read_adapters(adapter_dir, &Device::Cpu)?;
     let model = TrainModel::from_dir(base, &crate::trainer::FreezeSpec::none(), &Device::Cpu)?;
     let mut weights = model.current_weights();
-    let mut merged = 0;
-    for (k, a) in &adapters {
-        let Some(m) = k
-            .strip_prefix("base_model.model.")
-            .and_then(|k| k.strip_suffix(".lora_A.weight"))
-        else {
-            continue;
-        };
-        let name = format!("{m}.weight");
-        let b = adapters
-            .get(&format!("base_model.model.{m}.lora_B.weight"))
-            .ok_or_else(|| TrainError::Checkpoint {
-                path: adapter_dir.join(ADAPTER_FILE),
-                reason: format!("no lora_B for {m}"),
-            })?;
-        let w = weights.get(&name).ok_or_else(|| TrainError::Checkpoint {
+    let merged = crate::lora::merge_peft(&mut weights, &adapters, scale).map_err(|reason| {
+        TrainError::Checkpoint {
             path: adapter_dir.join(ADAPTER_FILE),
-            reason: format!("the base has no weight {name}"),
-        })?;
-        let m = crate::trainer::merge_adapter(w, a, b, alpha / r)?;
-        weights.insert(name, m);
-        merged += 1;
-    }
+            reason,
+        }
+    })?;
     std::fs::create_dir_all(out).map_err(io(out))?;
     let files = ModelConfig {
         base: base.to_path_buf(),
@@ -375,6 +334,7 @@ pub fn merge_lora(base: &Path, adapter_dir: &Path, out: &Path) -> Result<PathBuf
         config: None,
         preprocessor: None,
         seed: 0,
+        positions: Default::default(),
     };
     let partial = out.join(".merge.partial");
     std::fs::create_dir_all(&partial).map_err(io(&partial))?;
@@ -399,7 +359,7 @@ pub fn restore_zero(
     dir: &Path,
     layout: &crate::flat::FlatLayout,
     rank: usize,
-) -> Result<crate::parallel::ZeroShard> {
+) -> Result<crate::dist::parallel::ZeroShard> {
     let lpath = dir.join(ZERO_LAYOUT_FILE);
     let bad = |path: &Path, reason: String| TrainError::Checkpoint {
         path: path.to_path_buf(),
@@ -420,7 +380,7 @@ pub fn restore_zero(
         ));
     }
     let range = layout.shard(rank);
-    let mut out = crate::parallel::ZeroShard {
+    let mut out = crate::dist::parallel::ZeroShard {
         exp_avg: vec![0.0; range.len()],
         exp_avg_sq: vec![0.0; range.len()],
         master: None,

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
+pub use crate::lora::{LoraConfig, LORA_TARGETS};
+
 use crate::optim::{Component, GroupConfig};
 use crate::{Result, TrainError};
 
@@ -23,33 +25,6 @@ pub struct RunConfig {
     /// Train low-rank adapters on a frozen base instead of the weights themselves.
     #[serde(default)]
     pub lora: Option<LoraConfig>,
-}
-
-/// LoRA (`W x + alpha / rank * B A x` on the target linears of the decoder blocks); adapters are
-/// saved in the PEFT layout.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LoraConfig {
-    #[serde(default = "lora_rank")]
-    pub rank: usize,
-    #[serde(default = "lora_alpha")]
-    pub alpha: f64,
-    /// Linear layers of the decoder blocks to adapt (module names).
-    #[serde(default = "lora_targets")]
-    pub targets: Vec<String>,
-    /// Seed of the A matrices' initialisation (B starts at zero).
-    #[serde(default)]
-    pub seed: u64,
-}
-
-fn lora_rank() -> usize {
-    16
-}
-fn lora_alpha() -> f64 {
-    32.0
-}
-fn lora_targets() -> Vec<String> {
-    LORA_TARGETS.iter().map(|s| s.to_string()).collect()
 }
 
 /// Where the starting weights come from.
@@ -71,6 +46,22 @@ pub struct ModelConfig {
     pub preprocessor: Option<PathBuf>,
     #[serde(default)]
     pub seed: u64,
+    /// How a `random` init sets the ViT's patch position embeddings.
+    #[serde(default)]
+    pub positions: PositionInit,
+}
+
+/// The ViT position embedding of a random init (`[model] positions`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PositionInit {
+    /// Seeded uniform at CLIP's `emb_dim^-0.5` standard deviation.
+    #[default]
+    Random,
+    /// A 2-D cosine/sine code of each patch's row and column (a DCT basis over the crop's patch
+    /// grid), so every patch token carries a position a linear read-out can decode from step 0;
+    /// the class position stays random. Trained like the random one.
+    Sincos,
 }
 
 impl ModelConfig {
@@ -100,14 +91,11 @@ pub struct DataConfig {
     pub sources: Vec<SourceConfig>,
 }
 
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// One `[[data.sources]]` entry: what every source has (its name and share of the mixture) and,
+/// under `kind`, what it reads with that kind's own fields (unknown fields of a kind are errors).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SourceConfig {
     pub name: String,
-    /// `jsonl` (GraspMolmo's packaged samples, `path`), `prism` (the allenai/PRISM folder,
-    /// `path`, `split`, `target`), `taskgrasp-image` (the TaskGrasp-Image folder, `path`, `split`
-    /// mode, `fold`, `all_positives`) or `synthetic-pointing`.
-    pub kind: String,
     /// Share of the mixture (normalised over all sources); leave out for a source in a group.
     #[serde(default)]
     pub weight: f64,
@@ -118,71 +106,191 @@ pub struct SourceConfig {
     /// length; Molmo overrides PixMo-Cap with 50,000).
     #[serde(default)]
     pub size: Option<usize>,
-    /// PixMo sets and `parquet-qa` with URLs: the image cache of `graspmolmo-train fetch-images`.
+    #[serde(flatten)]
+    pub kind: SourceKind,
+}
+
+/// What a source reads, tagged by `kind`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum SourceKind {
+    /// GraspMolmo's packaged samples (`{"image": .., "conversations": [..]}` per line).
+    Jsonl(JsonlSourceConfig),
+    /// The allenai/PRISM folder (or `graspmolmo datagen`'s output).
+    Prism(PrismSourceConfig),
+    /// A TaskGrasp-Image folder.
+    TaskgraspImage(TaskGraspSourceConfig),
+    /// Coloured shapes with "point to the red circle" prompts, rendered on the fly.
+    SyntheticPointing(SyntheticSourceConfig),
+    PixmoPoints(PixmoSourceConfig),
+    PixmoCount(PixmoSourceConfig),
+    PixmoCap(PixmoSourceConfig),
+    PixmoCapQa(PixmoSourceConfig),
+    PixmoAskModelAnything(PixmoSourceConfig),
+    PixmoPointExplanations(PixmoSourceConfig),
+    /// Any question/answer parquet set.
+    ParquetQa(ParquetQaSourceConfig),
+}
+
+impl SourceKind {
+    /// The `kind` name as written in the config.
+    pub fn name(&self) -> &'static str {
+        match self {
+            SourceKind::Jsonl(_) => "jsonl",
+            SourceKind::Prism(_) => "prism",
+            SourceKind::TaskgraspImage(_) => "taskgrasp-image",
+            SourceKind::SyntheticPointing(_) => "synthetic-pointing",
+            SourceKind::PixmoPoints(_) => "pixmo-points",
+            SourceKind::PixmoCount(_) => "pixmo-count",
+            SourceKind::PixmoCap(_) => "pixmo-cap",
+            SourceKind::PixmoCapQa(_) => "pixmo-cap-qa",
+            SourceKind::PixmoAskModelAnything(_) => "pixmo-ask-model-anything",
+            SourceKind::PixmoPointExplanations(_) => "pixmo-point-explanations",
+            SourceKind::ParquetQa(_) => "parquet-qa",
+        }
+    }
+
+    /// The PixMo set and its fields, for the six PixMo kinds.
+    pub fn pixmo(
+        &self,
+    ) -> Option<(
+        graspmolmo_data::datasets::pixmo::PixmoKind,
+        &PixmoSourceConfig,
+    )> {
+        use graspmolmo_data::datasets::pixmo::PixmoKind as K;
+        Some(match self {
+            SourceKind::PixmoPoints(c) => (K::Points, c),
+            SourceKind::PixmoCount(c) => (K::Count, c),
+            SourceKind::PixmoCap(c) => (K::Cap, c),
+            SourceKind::PixmoCapQa(c) => (K::CapQa, c),
+            SourceKind::PixmoAskModelAnything(c) => (K::AskModelAnything, c),
+            SourceKind::PixmoPointExplanations(c) => (K::PointExplanations, c),
+            _ => return None,
+        })
+    }
+}
+
+/// `kind = "jsonl"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JsonlSourceConfig {
+    /// The `.jsonl` file (image paths in it are relative to its folder).
+    pub path: PathBuf,
+}
+
+/// `kind = "prism"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrismSourceConfig {
+    pub path: PathBuf,
+    /// `train` (default) or `test`.
     #[serde(default)]
-    pub images: Option<PathBuf>,
+    pub split: Option<String>,
+    /// What an example asks and answers: `cot` (default: the task, answered with the chain of
+    /// thought, as GraspMolmo trained), `point` (the task, the point alone) or `object` ("point
+    /// to the object", answered "The mug is here." and the point; for one-object views, a
+    /// curriculum's first stage).
+    #[serde(default)]
+    pub target: Option<String>,
+}
+
+/// `kind = "taskgrasp-image"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskGraspSourceConfig {
+    pub path: PathBuf,
+    /// The split mode: `t` (default), `o` or `i`.
+    #[serde(default)]
+    pub split: Option<String>,
+    /// The fold (default 0).
+    #[serde(default)]
+    pub fold: Option<u32>,
+    /// One example per positive grasp instead of the reference's last positive.
+    #[serde(default)]
+    pub all_positives: bool,
+}
+
+/// `kind = "synthetic-pointing"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticSourceConfig {
+    /// Number of examples.
+    pub count: usize,
+    /// `[width, height]` (default [96, 72]).
+    #[serde(default)]
+    pub image_size: Option<(usize, usize)>,
+    #[serde(default)]
+    pub seed: u64,
+    /// Shapes per scene, `[min, max]` (default [2, 3]).
+    #[serde(default)]
+    pub shapes: Option<(usize, usize)>,
+    /// Shape radius range as a fraction of the image's short side, `[min, max]` (default
+    /// [0.10, 0.18]).
+    #[serde(default)]
+    pub shape_radius: Option<(f64, f64)>,
+    /// One background colour `[r, g, b]` for every scene (default: a random light colour per
+    /// scene).
+    #[serde(default)]
+    pub background: Option<[u8; 3]>,
+    /// Ask "point to the shape" without naming it (needs `shapes = [1, 1]`); the answer's
+    /// colour and kind then come from the image.
+    #[serde(default)]
+    pub anonymous: bool,
+}
+
+/// The six PixMo kinds (`pixmo-points`, `pixmo-count`, `pixmo-cap`, `pixmo-cap-qa`,
+/// `pixmo-ask-model-anything`, `pixmo-point-explanations`): the Hugging Face parquet shards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PixmoSourceConfig {
+    /// The dataset folder with `data/*.parquet`.
+    pub path: PathBuf,
+    /// Selects `<split>-*.parquet`.
+    #[serde(default)]
+    pub split: Option<String>,
+    /// The image cache of `graspmolmo-train fetch-images`.
+    pub images: PathBuf,
     /// PixMo-Points / PixMo-Count: `pointing` or `point_count` (defaults: point_count for
-    /// PixMo-Points, pointing for PixMo-Count, as Molmo's `counting=False` gives them);
-    /// `parquet-qa` (required): Molmo's style of the set (`vqa2`, `text_vqa`, `chart_qa`, ...),
-    /// which prefixes every question (`vqa2: <question>`).
+    /// PixMo-Points, pointing for PixMo-Count, as Molmo's `counting=False` gives them).
     #[serde(default)]
     pub style: Option<String>,
     /// PixMo-Cap: train on a random transcript instead of the caption.
     #[serde(default)]
     pub transcripts: bool,
-    /// `parquet-qa`: the question, answer and image columns (default question, answer, image).
+}
+
+/// `kind = "parquet-qa"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParquetQaSourceConfig {
+    /// The dataset folder with `data/*.parquet`.
+    pub path: PathBuf,
+    #[serde(default)]
+    pub split: Option<String>,
+    /// Molmo's style of the set (`vqa2`, `text_vqa`, `chart_qa`, ...), which prefixes every
+    /// question (`vqa2: <question>`).
+    pub style: String,
+    /// The question, answer and image columns (default question, answer, image).
     #[serde(default)]
     pub question_column: Option<String>,
     #[serde(default)]
     pub answer_column: Option<String>,
     #[serde(default)]
     pub image_column: Option<String>,
+    /// The image cache for URL images.
     #[serde(default)]
-    pub path: Option<PathBuf>,
-    /// synthetic-pointing: number of examples, image size and seed.
-    #[serde(default)]
-    pub count: Option<usize>,
-    #[serde(default)]
-    pub image_size: Option<(usize, usize)>,
-    #[serde(default)]
-    pub seed: Option<u64>,
-    /// synthetic-pointing: shapes per scene, `[min, max]` (default [2, 3]).
-    #[serde(default)]
-    pub shapes: Option<(usize, usize)>,
-    /// synthetic-pointing: shape radius range as a fraction of the image's short side,
-    /// `[min, max]` (default [0.10, 0.18]).
-    #[serde(default)]
-    pub shape_radius: Option<(f64, f64)>,
-    /// synthetic-pointing: one background colour `[r, g, b]` for every scene (default: a random
-    /// light colour per scene).
-    #[serde(default)]
-    pub background: Option<[u8; 3]>,
-    /// synthetic-pointing: ask "point to the shape" without naming it (needs `shapes = [1, 1]`);
-    /// the answer's colour and kind then come from the image.
-    #[serde(default)]
-    pub anonymous: bool,
-    /// prism: `train` (default) or `test`; taskgrasp-image: the split mode, `t` (default), `o`, `i`.
-    #[serde(default)]
-    pub split: Option<String>,
-    /// taskgrasp-image: the fold (default 0).
-    #[serde(default)]
-    pub fold: Option<u32>,
-    /// prism: what an example asks and answers: `cot` (default: the task, answered with the
-    /// chain of thought, as GraspMolmo trained), `point` (the task, the point alone) or `object`
-    /// ("point to the object", answered "The mug is here." and the point; for one-object views,
-    /// a curriculum's first stage).
-    #[serde(default)]
-    pub target: Option<String>,
-    /// taskgrasp-image: one example per positive grasp instead of the reference's last positive.
-    #[serde(default)]
-    pub all_positives: bool,
+    pub images: Option<PathBuf>,
 }
 
 impl SourceConfig {
-    /// A prism source's `target` (default `cot`); an unknown name is an error naming the source.
-    pub fn prism_target(&self) -> Result<graspmolmo_data::datasets::prism::PrismTarget> {
+    /// A prism source's `target` (default `cot`); an unknown name is an error naming the
+    /// source.
+    pub fn prism_target(
+        &self,
+        target: Option<&str>,
+    ) -> Result<graspmolmo_data::datasets::prism::PrismTarget> {
         use graspmolmo_data::datasets::prism::PrismTarget;
-        match self.target.as_deref() {
+        match target {
             None => Ok(PrismTarget::Cot),
             Some(t) => PrismTarget::parse(t).ok_or_else(|| {
                 TrainError::Config(format!(
@@ -359,11 +467,26 @@ impl RunConfig {
         }
         fix(&mut cfg.run.out);
         for s in &mut cfg.data.sources {
-            if let Some(p) = &mut s.path {
-                fix(p);
-            }
-            if let Some(p) = &mut s.images {
-                fix(p);
+            match &mut s.kind {
+                SourceKind::Jsonl(c) => fix(&mut c.path),
+                SourceKind::Prism(c) => fix(&mut c.path),
+                SourceKind::TaskgraspImage(c) => fix(&mut c.path),
+                SourceKind::SyntheticPointing(_) => {}
+                SourceKind::ParquetQa(c) => {
+                    fix(&mut c.path);
+                    if let Some(i) = &mut c.images {
+                        fix(i);
+                    }
+                }
+                SourceKind::PixmoPoints(c)
+                | SourceKind::PixmoCount(c)
+                | SourceKind::PixmoCap(c)
+                | SourceKind::PixmoCapQa(c)
+                | SourceKind::PixmoAskModelAnything(c)
+                | SourceKind::PixmoPointExplanations(c) => {
+                    fix(&mut c.path);
+                    fix(&mut c.images);
+                }
             }
         }
         cfg.check()?;
@@ -371,6 +494,30 @@ impl RunConfig {
     }
 
     pub fn from_toml(text: &str) -> Result<Self> {
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| TrainError::Config(e.to_string()))?;
+        // Each source on its own first, so that an error names the source at fault (the
+        // kind's fields are flattened into the entry, where the parser's position is lost).
+        let sources = table
+            .get("data")
+            .and_then(|d| d.get("sources"))
+            .and_then(|s| s.as_array());
+        for s in sources.into_iter().flatten() {
+            let name = s.get("name").and_then(|n| n.as_str()).unwrap_or("?");
+            let kind = s.get("kind").and_then(|n| n.as_str());
+            if s.get("target").is_some() && kind != Some("prism") {
+                return Err(TrainError::Config(format!(
+                    "data source {name:?}: target is a prism option"
+                )));
+            }
+            if let Err(e) = s.clone().try_into::<SourceConfig>() {
+                return Err(TrainError::Config(format!(
+                    "data source {name:?}: {}",
+                    e.message()
+                )));
+            }
+        }
         let cfg: RunConfig = toml::from_str(text).map_err(|e| TrainError::Config(e.to_string()))?;
         Ok(cfg)
     }
@@ -404,98 +551,57 @@ impl RunConfig {
             return bad("data.sources is empty".into());
         }
         for s in &self.data.sources {
-            if s.target.is_some() && s.kind != "prism" {
-                return bad(format!(
-                    "data source {:?}: target is a prism option",
-                    s.name
-                ));
-            }
-            match s.kind.as_str() {
-                "jsonl" => match &s.path {
-                    Some(p) if p.is_file() => {}
-                    Some(p) => {
-                        return bad(format!(
-                            "data source {:?}: {} does not exist",
-                            s.name,
-                            p.display()
-                        ))
-                    }
-                    None => return bad(format!("data source {:?} (jsonl) needs a path", s.name)),
-                },
-                "prism" | "taskgrasp-image" => {
-                    let Some(p) = &s.path else {
-                        return bad(format!("data source {:?} ({}) needs a path", s.name, s.kind));
-                    };
-                    if !p.is_dir() {
-                        return bad(format!(
-                            "data source {:?}: {} is not a folder",
-                            s.name,
-                            p.display()
-                        ));
-                    }
-                    let split_ok = match (s.kind.as_str(), s.split.as_deref()) {
-                        (_, None) => true,
-                        ("prism", Some(v)) => matches!(v, "train" | "test"),
-                        (_, Some(v)) => matches!(v, "t" | "o" | "i"),
-                    };
-                    if !split_ok {
-                        return bad(format!(
-                            "data source {:?}: split {:?} is not {}",
-                            s.name,
-                            s.split.as_deref().unwrap_or(""),
-                            if s.kind == "prism" { "train or test" } else { "t, o or i" }
-                        ));
-                    }
-                    if s.kind == "prism" {
-                        s.prism_target()?;
+            let at = |m: String| bad(format!("data source {:?}: {m}", s.name));
+            let folder = |p: &Path| match p.is_dir() {
+                true => Ok(()),
+                false => at(format!("{} is not a folder", p.display())),
+            };
+            match &s.kind {
+                SourceKind::Jsonl(c) => {
+                    if !c.path.is_file() {
+                        return at(format!("{} does not exist", c.path.display()));
                     }
                 }
-                "synthetic-pointing" => {
-                    if s.count.unwrap_or(0) == 0 {
-                        return bad(format!("data source {:?}: count must be > 0", s.name));
+                SourceKind::Prism(c) => {
+                    folder(&c.path)?;
+                    if !matches!(c.split.as_deref(), None | Some("train" | "test")) {
+                        return at(format!(
+                            "split {:?} is not train or test",
+                            c.split.as_deref().unwrap_or("")
+                        ));
                     }
-                    check_radius(s.shape_radius, &format!("data source {:?}", s.name))?;
-                    if s.anonymous && s.shapes != Some((1, 1)) {
-                        return bad(format!(
-                            "data source {:?}: anonymous prompts need shapes = [1, 1] (\"point to the shape\" is ambiguous with several)",
-                            s.name
+                    s.prism_target(c.target.as_deref())?;
+                }
+                SourceKind::TaskgraspImage(c) => {
+                    folder(&c.path)?;
+                    if !matches!(c.split.as_deref(), None | Some("t" | "o" | "i")) {
+                        return at(format!(
+                            "split {:?} is not t, o or i",
+                            c.split.as_deref().unwrap_or("")
                         ));
                     }
                 }
-                k if k == "parquet-qa" || graspmolmo_data::datasets::pixmo::PixmoKind::parse(k).is_some() => {
-                    let Some(p) = &s.path else {
-                        return bad(format!("data source {:?} ({k}) needs a path (the dataset folder)", s.name));
-                    };
-                    if !p.is_dir() {
-                        return bad(format!("data source {:?}: {} is not a folder", s.name, p.display()));
+                SourceKind::SyntheticPointing(c) => {
+                    if c.count == 0 {
+                        return at("count must be > 0".into());
                     }
-                    if k != "parquet-qa" && s.images.is_none() {
-                        return bad(format!(
-                            "data source {:?} ({k}) needs images = the cache folder of `graspmolmo-train fetch-images`",
-                            s.name
-                        ));
-                    }
-                    if k == "parquet-qa" && s.style.is_none() {
-                        return bad(format!(
-                            "data source {:?} (parquet-qa) needs style, Molmo's style name of the set (vqa2, text_vqa, chart_qa, ...)",
-                            s.name
-                        ));
-                    }
-                    if matches!(k, "pixmo-points" | "pixmo-count")
-                        && !matches!(s.style.as_deref(), None | Some("pointing" | "point_count"))
-                    {
-                        return bad(format!(
-                            "data source {:?}: style must be pointing or point_count",
-                            s.name
-                        ));
+                    check_radius(c.shape_radius, &format!("data source {:?}", s.name))?;
+                    if c.anonymous && c.shapes != Some((1, 1)) {
+                        return at("anonymous prompts need shapes = [1, 1] (\"point to the shape\" is ambiguous with several)".into());
                     }
                 }
+                SourceKind::ParquetQa(c) => folder(&c.path)?,
                 k => {
-                    return bad(format!(
-                        "data source {:?}: unknown kind {k:?} (jsonl, prism, taskgrasp-image, synthetic-pointing, parquet-qa, {})",
-                        s.name,
-                        graspmolmo_data::datasets::pixmo::PixmoKind::NAMES.join(", ")
-                    ))
+                    let Some((kind, c)) = k.pixmo() else {
+                        return at(format!("kind {} has no check", k.name()));
+                    };
+                    folder(&c.path)?;
+                    use graspmolmo_data::datasets::pixmo::PixmoKind;
+                    if matches!(kind, PixmoKind::Points | PixmoKind::Count)
+                        && !matches!(c.style.as_deref(), None | Some("pointing" | "point_count"))
+                    {
+                        return at("style must be pointing or point_count".into());
+                    }
                 }
             }
             match &s.group {
@@ -569,10 +675,60 @@ max_steps = 3
                 .unwrap_err();
         assert!(err.to_string().contains("max_stepz"), "{err}");
     }
-}
 
-/// Linear layers LoRA adapts by default: the decoder's attention and MLP projections.
-pub const LORA_TARGETS: [&str; 4] = ["att_proj", "attn_out", "ff_proj", "ff_out"];
+    #[test]
+    fn each_source_kind_takes_its_own_fields_and_an_error_names_the_source() {
+        let with = |src: &str| {
+            RunConfig::from_toml(&MINIMAL.replace(
+                r#"{ name = "s", kind = "synthetic-pointing", weight = 1.0, count = 10 }"#,
+                src,
+            ))
+        };
+        let cfg = with(
+            r#"{ name = "p", kind = "prism", weight = 1.0, path = "x", split = "test", target = "point" }"#,
+        )
+        .unwrap();
+        let SourceKind::Prism(c) = &cfg.data.sources[0].kind else {
+            panic!("{:?}", cfg.data.sources[0]);
+        };
+        assert_eq!(
+            (c.path.as_path(), c.split.as_deref(), c.target.as_deref()),
+            (Path::new("x"), Some("test"), Some("point"))
+        );
+        assert_eq!(cfg.data.sources[0].kind.name(), "prism");
+        let cfg =
+            with(r#"{ name = "c", kind = "pixmo-count", group = "g", path = "x", images = "i" }"#)
+                .unwrap();
+        let (kind, c) = cfg.data.sources[0].kind.pixmo().unwrap();
+        assert_eq!(kind, graspmolmo_data::datasets::pixmo::PixmoKind::Count);
+        assert_eq!(c.images, PathBuf::from("i"));
+        for (src, why) in [
+            // Another kind's field.
+            (
+                r#"{ name = "p", kind = "prism", path = "x", fold = 2 }"#,
+                "fold",
+            ),
+            // A kind's required field.
+            (r#"{ name = "p", kind = "prism" }"#, "path"),
+            (
+                r#"{ name = "q", kind = "parquet-qa", path = "x" }"#,
+                "style",
+            ),
+            (
+                r#"{ name = "c", kind = "pixmo-cap", path = "x" }"#,
+                "images",
+            ),
+            (r#"{ name = "k", kind = "no-such-kind" }"#, "no-such-kind"),
+        ] {
+            let err = with(src).unwrap_err().to_string();
+            let name = src.split('"').nth(1).unwrap();
+            assert!(
+                err.contains(&format!("data source {name:?}")) && err.contains(why),
+                "{src}: {err}"
+            );
+        }
+    }
+}
 
 /// Which tensors are not trained.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

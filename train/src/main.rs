@@ -165,14 +165,14 @@ fn fetch_images(cli: &Sub) -> anyhow::Result<u8> {
         return Ok(0);
     };
     let cache = cache.clone().unwrap_or_else(|| data.join("images"));
-    let images = graspmolmo_train::images::images_of(data, split.as_deref())?;
-    let opts = graspmolmo_train::images::FetchOptions {
+    let images = graspmolmo_train::data::images::images_of(data, split.as_deref())?;
+    let opts = graspmolmo_train::data::images::FetchOptions {
         jobs: *jobs,
         tries: *tries,
         timeout: std::time::Duration::from_secs(*timeout),
         progress: !*quiet,
     };
-    let report = graspmolmo_train::images::fetch(&cache, &images, &opts)?;
+    let report = graspmolmo_train::data::images::fetch(&cache, &images, &opts)?;
     let text = serde_json::to_vec_pretty(&report)?;
     graspmolmo_weights::fsutil::write_atomic(&cache.join("fetch-report.json"), &text)?;
     if *json {

@@ -13,16 +13,15 @@ use serde::Serialize;
 
 use crate::batch::{tokenize, TrainExample};
 use crate::checkpoint::{self, TrainerState};
-use crate::config::{EvalConfig, RunConfig};
+use crate::config::{EvalConfig, RunConfig, SourceKind};
+use crate::data::sources::{ParquetQaSource, PixmoSource, PrismSource, TaskGraspSource};
+use crate::data::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::data::{Dataset, JsonlDataset, MixtureSampler, SplitMix64};
+use crate::dist::parallel::DataParallel;
 use crate::dist::{Collective, SingleProcess};
 use crate::optim::{Optimizer, Schedule};
-use crate::parallel::DataParallel;
-use crate::sources::{ParquetQaSource, PixmoSource, PrismSource, TaskGraspSource};
-use crate::synthetic::{SyntheticPointing, DEFAULT_RADIUS, DEFAULT_SHAPES};
 use crate::trainer::{StepReport, TrainModel};
 use crate::{Result, TrainError};
-use graspmolmo_data::datasets::pixmo::PixmoKind;
 use graspmolmo_data::datasets::prism::Split;
 
 /// One line of `metrics.jsonl`.
@@ -70,89 +69,49 @@ pub fn build_sources(cfg: &RunConfig) -> Result<Vec<Box<dyn Dataset>>> {
         .sources
         .iter()
         .map(|s| -> Result<Box<dyn Dataset>> {
-            Ok(match s.kind.as_str() {
-                "jsonl" => {
-                    let p = s
-                        .path
-                        .as_ref()
-                        .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
-                    Box::new(JsonlDataset::open(&s.name, p)?)
+            Ok(match &s.kind {
+                SourceKind::Jsonl(c) => Box::new(JsonlDataset::open(&s.name, &c.path)?),
+                SourceKind::Prism(c) => {
+                    let split = Split::parse(c.split.as_deref().unwrap_or("train"))
+                        .ok_or_else(|| TrainError::Config(format!("{}: bad split", s.name)))?;
+                    let target = s.prism_target(c.target.as_deref())?;
+                    Box::new(PrismSource::open(&s.name, &c.path, split, target)?)
                 }
-                "prism" | "taskgrasp-image" => {
-                    let p = s
-                        .path
-                        .as_ref()
-                        .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
-                    if s.kind == "prism" {
-                        let split = Split::parse(s.split.as_deref().unwrap_or("train"))
-                            .ok_or_else(|| TrainError::Config(format!("{}: bad split", s.name)))?;
-                        Box::new(PrismSource::open(&s.name, p, split, s.prism_target()?)?)
-                    } else {
-                        Box::new(TaskGraspSource::open(
-                            &s.name,
-                            p,
-                            s.split.as_deref().unwrap_or("t"),
-                            s.fold.unwrap_or(0),
-                            s.all_positives,
-                        )?)
-                    }
+                SourceKind::TaskgraspImage(c) => Box::new(TaskGraspSource::open(
+                    &s.name,
+                    &c.path,
+                    c.split.as_deref().unwrap_or("t"),
+                    c.fold.unwrap_or(0),
+                    c.all_positives,
+                )?),
+                SourceKind::ParquetQa(c) => Box::new(ParquetQaSource::open(
+                    &s.name,
+                    &c.path,
+                    c.split.as_deref(),
+                    (
+                        c.question_column.as_deref().unwrap_or("question"),
+                        c.answer_column.as_deref().unwrap_or("answer"),
+                        c.image_column.as_deref().unwrap_or("image"),
+                    ),
+                    c.images.as_deref(),
+                    &c.style,
+                )?),
+                SourceKind::SyntheticPointing(c) => {
+                    Box::new(SyntheticPointing::from_config(&s.name, c))
                 }
-                "parquet-qa" => {
-                    let p = s
-                        .path
-                        .as_ref()
-                        .ok_or_else(|| TrainError::Config(format!("{} needs a path", s.name)))?;
-                    Box::new(ParquetQaSource::open(
-                        &s.name,
-                        p,
-                        s.split.as_deref(),
-                        (
-                            s.question_column.as_deref().unwrap_or("question"),
-                            s.answer_column.as_deref().unwrap_or("answer"),
-                            s.image_column.as_deref().unwrap_or("image"),
-                        ),
-                        s.images.as_deref(),
-                        s.style.as_deref().unwrap_or("plain"),
-                    )?)
-                }
-                k if PixmoKind::parse(k).is_some() => {
-                    let kind = PixmoKind::parse(k).ok_or_else(|| TrainError::Config(k.into()))?;
-                    let (p, images) = match (&s.path, &s.images) {
-                        (Some(p), Some(i)) => (p, i),
-                        _ => {
-                            return Err(TrainError::Config(format!(
-                                "{} needs path and images",
-                                s.name
-                            )))
-                        }
-                    };
+                k => {
+                    let (kind, c) = k.pixmo().ok_or_else(|| {
+                        TrainError::Config(format!("{}: kind {} has no reader", s.name, k.name()))
+                    })?;
                     Box::new(PixmoSource::open(
                         &s.name,
                         kind,
-                        p,
-                        s.split.as_deref(),
-                        images,
-                        s.style.as_deref(),
-                        s.transcripts,
+                        &c.path,
+                        c.split.as_deref(),
+                        &c.images,
+                        c.style.as_deref(),
+                        c.transcripts,
                     )?)
-                }
-                _ => {
-                    let (w, h) = s.image_size.unwrap_or((96, 72));
-                    let (lo, hi) = s.shapes.unwrap_or(DEFAULT_SHAPES);
-                    let (rmin, rmax) = s.shape_radius.unwrap_or(DEFAULT_RADIUS);
-                    Box::new(
-                        SyntheticPointing::new(
-                            &s.name,
-                            s.seed.unwrap_or(0),
-                            s.count.unwrap_or(0),
-                            w,
-                            h,
-                        )
-                        .with_shapes(lo, hi)
-                        .with_radius(rmin, rmax)
-                        .with_background(s.background)
-                        .with_anonymous(s.anonymous),
-                    )
                 }
             })
         })
@@ -227,7 +186,13 @@ impl Run {
                             .config
                             .clone()
                             .unwrap_or_else(|| cfg.model.base.join("config.json"));
-                        TrainModel::random(&path, cfg.model.seed, freeze, device)?
+                        TrainModel::random_with(
+                            &path,
+                            cfg.model.seed,
+                            cfg.model.positions,
+                            freeze,
+                            device,
+                        )?
                     }
                     _ => TrainModel::from_dir(&cfg.model.base, freeze, device)?,
                 };

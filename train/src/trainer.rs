@@ -15,6 +15,9 @@ use serde::{Deserialize, Serialize};
 pub use crate::config::{FreezeSpec, Precision};
 
 use crate::batch::TrainExample;
+use crate::config::PositionInit;
+use crate::lora::LoraConfig;
+pub use crate::lora::{merge_adapter, Lora};
 use crate::optim::ClipReport;
 use crate::recompute::{DecoderRun, Recompute, VitRun};
 use crate::{Result, TrainError};
@@ -36,66 +39,6 @@ pub struct TrainModel {
     pub lora: Option<Lora>,
     /// Components whose blocks are recomputed in backward (activation checkpointing).
     pub recompute: Recompute,
-}
-
-/// Low-rank adapters: for each target weight `W` [out, in], `A` [r, in] and `B` [out, r];
-/// the model runs `W + scale * B A` with `scale = alpha / r`.
-#[derive(Debug, Clone)]
-pub struct Lora {
-    pub rank: usize,
-    pub alpha: f64,
-    pub targets: Vec<String>,
-    /// (weight name, A, B) in name order.
-    pub adapters: Vec<(String, Var, Var)>,
-}
-
-impl Lora {
-    pub fn scale(&self) -> f64 {
-        self.alpha / self.rank as f64
-    }
-
-    /// The PEFT module name of a weight (`...att_proj.weight` -> `...att_proj`).
-    pub fn module(weight: &str) -> &str {
-        weight.strip_suffix(".weight").unwrap_or(weight)
-    }
-
-    /// The adapters under PEFT's names (`base_model.model.<module>.lora_A.weight`, `lora_B`).
-    pub fn peft_tensors(&self) -> BTreeMap<String, Tensor> {
-        let mut out = BTreeMap::new();
-        for (w, a, b) in &self.adapters {
-            let m = Self::module(w);
-            out.insert(
-                format!("base_model.model.{m}.lora_A.weight"),
-                a.as_tensor().clone(),
-            );
-            out.insert(
-                format!("base_model.model.{m}.lora_B.weight"),
-                b.as_tensor().clone(),
-            );
-        }
-        out
-    }
-
-    /// PEFT's `adapter_config.json`.
-    pub fn peft_config(&self, base: &Path) -> serde_json::Value {
-        serde_json::json!({
-            "peft_type": "LORA",
-            "task_type": "CAUSAL_LM",
-            "r": self.rank,
-            "lora_alpha": self.alpha,
-            "lora_dropout": 0.0,
-            "bias": "none",
-            "fan_in_fan_out": false,
-            "target_modules": self.targets,
-            "base_model_name_or_path": base.display().to_string(),
-        })
-    }
-}
-
-/// `W + scale * B A`, the merged weight of one adapter.
-pub fn merge_adapter(w: &Tensor, a: &Tensor, b: &Tensor, scale: f64) -> Result<Tensor> {
-    let delta = (b.matmul(a)? * scale)?.to_dtype(w.dtype())?;
-    Ok((w + delta)?)
 }
 
 /// Weight name of the output head, which `example_gradients` differentiates itself.
@@ -154,89 +97,19 @@ impl TrainModel {
     }
 
     /// Freezes every weight and adds LoRA adapters to the target linears of the decoder blocks
-    /// (A seeded uniform in `±1/sqrt(in)`, B zero, as PEFT starts), which become the only trained
-    /// tensors. `adapters` (PEFT names) restores saved ones instead.
+    /// ([`Lora::new`]), which become the only trained tensors. `adapters` (PEFT names) restores
+    /// saved ones instead.
     pub fn with_lora(
         mut self,
-        cfg: &crate::config::LoraConfig,
+        cfg: &LoraConfig,
         adapters: Option<&HashMap<String, Tensor>>,
     ) -> Result<Self> {
         for (name, v) in std::mem::take(&mut self.trained) {
             self.weights.insert(name, v.as_tensor().detach());
         }
-        let dev = self.model.device().clone();
-        let mut rng = crate::data::SplitMix64(cfg.seed ^ 0x10_4A);
-        let mut list = Vec::new();
-        for (name, w) in &self.weights {
-            let is_target = name.contains("transformer.blocks.")
-                && name.ends_with(".weight")
-                && w.rank() == 2
-                && cfg.targets.iter().any(|t| name.contains(&format!(".{t}.")));
-            if !is_target {
-                continue;
-            }
-            let (out_f, in_f) = w.dims2()?;
-            let m = Lora::module(name);
-            let (a, b) = match adapters {
-                Some(saved) => {
-                    let get = |k: String| {
-                        saved
-                            .get(&k)
-                            .cloned()
-                            .ok_or_else(|| TrainError::Checkpoint {
-                                path: "adapter_model.safetensors".into(),
-                                reason: format!("no tensor {k}"),
-                            })
-                    };
-                    (
-                        get(format!("base_model.model.{m}.lora_A.weight"))?.to_device(&dev)?,
-                        get(format!("base_model.model.{m}.lora_B.weight"))?.to_device(&dev)?,
-                    )
-                }
-                None => {
-                    let bound = (in_f as f64).powf(-0.5);
-                    let v: Vec<f32> = (0..cfg.rank * in_f)
-                        .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
-                        .collect();
-                    (
-                        Tensor::from_vec(v, (cfg.rank, in_f), &dev)?,
-                        Tensor::zeros((out_f, cfg.rank), DType::F32, &dev)?,
-                    )
-                }
-            };
-            if a.dims() != [cfg.rank, in_f] || b.dims() != [out_f, cfg.rank] {
-                return Err(TrainError::Config(format!(
-                    "lora: adapters of {name} have shapes {:?} and {:?}, expected [{}, {in_f}] and [{out_f}, {}]",
-                    a.dims(),
-                    b.dims(),
-                    cfg.rank,
-                    cfg.rank
-                )));
-            }
-            list.push((
-                name.clone(),
-                Var::from_tensor(&a.to_dtype(DType::F32)?)?,
-                Var::from_tensor(&b.to_dtype(DType::F32)?)?,
-            ));
-        }
-        if list.is_empty() {
-            return Err(TrainError::Config(format!(
-                "lora: no decoder weight matches the targets {:?}",
-                cfg.targets
-            )));
-        }
-        for (w, a, b) in &list {
-            let m = Lora::module(w);
-            self.trained.push((format!("{m}.lora_A.weight"), a.clone()));
-            self.trained.push((format!("{m}.lora_B.weight"), b.clone()));
-        }
-        self.trained.sort_by(|a, b| a.0.cmp(&b.0));
-        self.lora = Some(Lora {
-            rank: cfg.rank,
-            alpha: cfg.alpha,
-            targets: cfg.targets.clone(),
-            adapters: list,
-        });
+        let lora = Lora::new(cfg, &self.weights, adapters, self.model.device())?;
+        self.trained = lora.trained();
+        self.lora = Some(lora);
         let dtype = self.compute_dtype;
         self.set_compute_dtype(dtype)?;
         Ok(self)
@@ -310,11 +183,7 @@ impl TrainModel {
             } else {
                 self.frozen_compute.clone()
             };
-            for (name, a, b) in &lora.adapters {
-                let w = &map[name];
-                let merged = merge_adapter(w, a.as_tensor(), b.as_tensor(), lora.scale())?;
-                map.insert(name.clone(), merged);
-            }
+            lora.merge_into(&mut map)?;
             let vb =
                 candle_nn::VarBuilder::from_tensors(map, self.compute_dtype, self.model.device());
             return Ok(Some(Molmo::new(&self.config, vb)?));
@@ -365,6 +234,17 @@ impl TrainModel {
         freeze: &FreezeSpec,
         device: &Device,
     ) -> Result<Self> {
+        Self::random_with(config_path, seed, PositionInit::Random, freeze, device)
+    }
+
+    /// [`Self::random`] with the ViT position embeddings set by `positions`.
+    pub fn random_with(
+        config_path: &Path,
+        seed: u64,
+        positions: PositionInit,
+        freeze: &FreezeSpec,
+        device: &Device,
+    ) -> Result<Self> {
         let config = &Config::from_file(config_path)?;
         let json = std::fs::read_to_string(config_path).map_err(|source| TrainError::Io {
             path: config_path.to_path_buf(),
@@ -386,6 +266,12 @@ impl TrainModel {
             let t = match random_init_std(config, &s.name, &s.shape) {
                 Some(std) => (t * (std / STD))?,
                 None => t,
+            };
+            let t = match positions {
+                PositionInit::Sincos if s.name.ends_with("image_vit.positional_embedding") => {
+                    sincos_positions(&t, config.vision.image_emb_dim)?
+                }
+                _ => t,
             };
             tensors.insert(s.name, t);
         }
@@ -414,6 +300,36 @@ pub struct ExampleGradients {
     pub z_sum: f64,
     pub n_tokens: f64,
     pub correct: usize,
+}
+
+/// `[num_pos, width]` position embeddings whose patch rows (row 0 is the class token's, kept)
+/// hold a 2-D code of the patch's grid row and column: a quarter of the width each for
+/// `cos(pi k (u + 0.5) / g)` and `sin(...)` of the column, then of the row (`k = 1..`, `g` the
+/// grid side), at amplitude 0.7 (the rms of a random patch embedding at init is ~0.5).
+fn sincos_positions(random: &Tensor, width: usize) -> Result<Tensor> {
+    let (num_pos, w) = random.dims2()?;
+    let grid = ((num_pos - 1) as f64).sqrt().round() as usize;
+    if grid * grid + 1 != num_pos || w != width || !width.is_multiple_of(4) {
+        return Err(TrainError::Config(format!(
+            "positions = \"sincos\" needs a square patch grid and a width divisible by 4, not {num_pos} positions of width {w}"
+        )));
+    }
+    let mut v: Vec<f32> = random.flatten_all()?.to_vec1()?;
+    let q = width / 4;
+    let code =
+        |u: usize, k: usize| std::f64::consts::PI * (k + 1) as f64 * (u as f64 + 0.5) / grid as f64;
+    for r in 0..grid {
+        for c in 0..grid {
+            let row = &mut v[(1 + r * grid + c) * width..][..width];
+            for k in 0..q {
+                row[k] = (0.7 * code(c, k).cos()) as f32;
+                row[q + k] = (0.7 * code(c, k).sin()) as f32;
+                row[2 * q + k] = (0.7 * code(r, k).cos()) as f32;
+                row[3 * q + k] = (0.7 * code(r, k).sin()) as f32;
+            }
+        }
+    }
+    Ok(Tensor::from_vec(v, (num_pos, width), random.device())?)
 }
 
 /// The standard deviation `TrainModel::random` gives a tensor instead of 0.02, if any.
@@ -730,6 +646,46 @@ mod tests {
         let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
         let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
         (v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn sincos_positions_code_each_patch_row_and_column() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/pointing/config-112.json");
+        let free = FreezeSpec::default();
+        let name = "model.vision_backbone.image_vit.positional_embedding";
+        let random = TrainModel::random(&cfg, 3, &free, &Device::Cpu).unwrap();
+        let coded =
+            TrainModel::random_with(&cfg, 3, PositionInit::Sincos, &free, &Device::Cpu).unwrap();
+        let rows =
+            |m: &TrainModel| -> Vec<Vec<f32>> { m.current_weights()[name].to_vec2().unwrap() };
+        let (r, c) = (rows(&random), rows(&coded));
+        // 112-px crops of 14-px patches: an 8x8 grid after the class position; width 32.
+        assert_eq!((c.len(), c[0].len()), (65, 32));
+        assert_eq!(c[0], r[0], "the class position keeps its random init");
+        let pi = std::f32::consts::PI;
+        for (row, col) in [(0usize, 0usize), (3, 5), (7, 2)] {
+            let v = &c[1 + row * 8 + col];
+            for k in 0..8 {
+                let (fc, fr) = (
+                    pi * (k + 1) as f32 * (col as f32 + 0.5) / 8.0,
+                    pi * (k + 1) as f32 * (row as f32 + 0.5) / 8.0,
+                );
+                for (got, want) in [
+                    (v[k], 0.7 * fc.cos()),
+                    (v[8 + k], 0.7 * fc.sin()),
+                    (v[16 + k], 0.7 * fr.cos()),
+                    (v[24 + k], 0.7 * fr.sin()),
+                ] {
+                    assert!((got - want).abs() < 1e-6, "patch ({row}, {col}) dim {k}");
+                }
+            }
+        }
+        // Every patch's code is its own.
+        for a in 1..65 {
+            for b in a + 1..65 {
+                assert!(c[a].iter().zip(&c[b]).any(|(x, y)| (x - y).abs() > 1e-3));
+            }
+        }
     }
 
     #[test]

@@ -464,7 +464,7 @@ fn png(w: u32, h: u32, shade: u8) -> Vec<u8> {
 }
 
 fn sha(b: &[u8]) -> String {
-    graspmolmo_train::images::sha256_hex(b)
+    graspmolmo_train::data::images::sha256_hex(b)
 }
 
 fn train_bin() -> Command {
@@ -558,7 +558,7 @@ fn fetch_images_caches_verified_files_reports_the_rest_and_training_skips_them()
     assert!(s(&failed[&url("/wrong.png")]).contains("sha256"), "{r}");
     assert_eq!(r["hash_mismatch"], serde_json::json!([url("/wrong.png")]));
     for b in &imgs {
-        let p = graspmolmo_train::images::content_path(&cache, &sha(b));
+        let p = graspmolmo_train::data::images::content_path(&cache, &sha(b));
         assert_eq!(std::fs::read(&p).unwrap(), *b, "{}", p.display());
     }
     // The flaky server was retried; the report is on disk too.

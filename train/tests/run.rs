@@ -11,7 +11,9 @@ use std::process::Stdio;
 use candle_core::{DType, Device, Tensor};
 use graspmolmo_tests::fixture;
 use graspmolmo_train::checkpoint;
-use graspmolmo_train::config::RunConfig;
+use graspmolmo_train::config::{
+    JsonlSourceConfig, RunConfig, SourceConfig, SourceKind, SyntheticSourceConfig,
+};
 use graspmolmo_train::run::Run;
 use graspmolmo_train::TrainError;
 
@@ -49,6 +51,14 @@ out = "{out}"
     let p = dir.join("run.toml");
     std::fs::write(&p, text).unwrap();
     p
+}
+
+/// The synthetic-pointing fields of a source the test config made.
+fn synthetic(s: &mut SourceConfig) -> &mut SyntheticSourceConfig {
+    match &mut s.kind {
+        SourceKind::SyntheticPointing(c) => c,
+        k => panic!("source {} is {}, not synthetic-pointing", s.name, k.name()),
+    }
 }
 
 fn losses(out: &Path) -> Vec<(u64, f32)> {
@@ -164,7 +174,7 @@ fn one_batch_overfits_and_the_checkpoint_loads_for_inference_with_the_same_logit
     );
     let mut cfg = RunConfig::from_file(&cfg_path).unwrap();
     cfg.data.sources.truncate(1);
-    cfg.data.sources[0].count = Some(1);
+    synthetic(&mut cfg.data.sources[0]).count = 1;
     cfg.optim.vit.lr = 3e-3;
     cfg.optim.connector.lr = 1e-2;
     cfg.optim.llm.lr = 1e-2;
@@ -313,7 +323,8 @@ fn bad_configs_and_examples_are_typed_errors() {
 fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     // A JSONL source with one good and one broken image.
-    let scene = graspmolmo_train::synthetic::SyntheticPointing::new("s", 3, 1, 64, 48).scene(0);
+    let scene =
+        graspmolmo_train::data::synthetic::SyntheticPointing::new("s", 3, 1, 64, 48).scene(0);
     std::fs::write(
         dir.path().join("good.png"),
         scene.image.encode_png().unwrap(),
@@ -338,12 +349,14 @@ fn a_broken_image_is_skipped_and_a_non_finite_loss_stops_with_the_last_good_chec
     );
     let mut cfg = RunConfig::from_file(&cfg_path).unwrap();
     cfg.data.sources.truncate(1);
-    cfg.data.sources[0] = graspmolmo_train::config::SourceConfig {
+    cfg.data.sources[0] = SourceConfig {
         name: "jsonl".into(),
-        kind: "jsonl".into(),
         weight: 1.0,
-        path: Some(dir.path().join("data.jsonl")),
-        ..Default::default()
+        group: None,
+        size: None,
+        kind: SourceKind::Jsonl(JsonlSourceConfig {
+            path: dir.path().join("data.jsonl"),
+        }),
     };
     let mut run = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
     let s = run.train(Some(2), false).unwrap();

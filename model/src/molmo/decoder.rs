@@ -5,7 +5,6 @@ use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::attention::{attention, Causal};
-use crate::bf16_ops;
 
 use super::config::*;
 use crate::autograd::differentiable;
@@ -36,7 +35,7 @@ impl Module for RmsNorm {
             }
             return candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps as f32);
         }
-        if let Some(y) = bf16_ops::rms_norm(x, &self.weight, self.eps)? {
+        if let Some(y) = crate::ops::rms_norm(x, &self.weight, self.eps)? {
             return Ok(y);
         }
         let xf = x.to_dtype(DType::F32)?;

@@ -7,6 +7,7 @@
 mod mpi_comm;
 #[cfg(feature = "nccl")]
 mod nccl_comm;
+pub mod parallel;
 pub mod rendezvous;
 
 use serde::Serialize;

@@ -99,6 +99,18 @@ impl SyntheticPointing {
         }
     }
 
+    /// The set a `kind = "synthetic-pointing"` source configures (default size 96x72).
+    pub fn from_config(name: &str, c: &crate::config::SyntheticSourceConfig) -> Self {
+        let (w, h) = c.image_size.unwrap_or((96, 72));
+        let (lo, hi) = c.shapes.unwrap_or(DEFAULT_SHAPES);
+        let (rmin, rmax) = c.shape_radius.unwrap_or(DEFAULT_RADIUS);
+        Self::new(name, c.seed, c.count, w, h)
+            .with_shapes(lo, hi)
+            .with_radius(rmin, rmax)
+            .with_background(c.background)
+            .with_anonymous(c.anonymous)
+    }
+
     /// The same set with one background colour for every scene instead of a random light one.
     pub fn with_background(mut self, background: Option<[u8; 3]>) -> Self {
         self.background = background;

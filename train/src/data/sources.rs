@@ -203,14 +203,15 @@ impl Dataset for PixmoSource {
             reason,
         };
         let row = self.set.row(index % self.set.len())?;
-        let path = crate::images::lookup(&self.images, &row.image_url, row.image_sha256.as_deref())
-            .ok_or_else(|| {
-                bad(format!(
-                    "image {} is not in the cache {} (run graspmolmo-train fetch-images)",
-                    row.image_url,
-                    self.images.display()
-                ))
-            })?;
+        let path =
+            crate::data::images::lookup(&self.images, &row.image_url, row.image_sha256.as_deref())
+                .ok_or_else(|| {
+                    bad(format!(
+                        "image {} is not in the cache {} (run graspmolmo-train fetch-images)",
+                        row.image_url,
+                        self.images.display()
+                    ))
+                })?;
         let size = match self.set.kind {
             graspmolmo_data::datasets::pixmo::PixmoKind::Count => Some(
                 image::image_dimensions(&path)
@@ -289,7 +290,7 @@ impl Dataset for ParquetQaSource {
                 let found = self
                     .images
                     .as_deref()
-                    .and_then(|c| crate::images::lookup(c, &url, sha256.as_deref()));
+                    .and_then(|c| crate::data::images::lookup(c, &url, sha256.as_deref()));
                 ImageSource::File(found.ok_or_else(|| TrainError::Example {
                     source_name: self.name.clone(),
                     index,

@@ -9,8 +9,8 @@
 
 use candle_core::Tensor;
 
+use super::Collective;
 use crate::batch::TrainExample;
-use crate::dist::Collective;
 use crate::flat::{clip_coefficients, FlatLayout};
 use crate::optim::{AdamCoefficients, Optimizer};
 use crate::trainer::{local_gradients, LossSums, StepReport, TrainModel};

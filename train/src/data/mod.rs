@@ -3,6 +3,10 @@
 //! [`MixtureSampler`] draws sources by weight, each source in a seeded per-epoch shuffle, from a
 //! position that checkpoints save and `--resume` restores.
 
+pub mod images;
+pub mod sources;
+pub mod synthetic;
+
 use std::path::{Path, PathBuf};
 
 use graspmolmo_data::RgbImage;
