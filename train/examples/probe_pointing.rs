@@ -17,9 +17,9 @@ use anyhow::Context;
 use candle_core::{DType, Device, IndexOp, Tensor, D};
 use graspmolmo_model::{Molmo, WeightFormat};
 use graspmolmo_train::batch::{tokenize_with, TrainExample};
+use graspmolmo_train::data::synthetic::{SyntheticPointing, DEFAULT_SHAPES};
 use graspmolmo_train::data::Dataset;
 use graspmolmo_train::run::evaluate_pointing_scenes;
-use graspmolmo_train::synthetic::{SyntheticPointing, DEFAULT_SHAPES};
 
 /// Image features added to the token embeddings of `ex` ([tokens, hidden]).
 fn injected(m: &Molmo, ex: &TrainExample) -> anyhow::Result<(Tensor, Tensor)> {
