@@ -6,7 +6,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use graspmolmo_tests::{fixture, proposer_checkpoint, read_mcap, sample_scene as scene};
+use graspmolmo_tests::{
+    fixture, proposer_checkpoint, read_mcap, sample_scene as scene, sample_scene_frame_args,
+};
 
 use crate::bin;
 
@@ -18,12 +20,7 @@ fn execute(prediction: &Path, calibration: &Path, log: &Path) -> std::process::O
         .arg("--calibration")
         .arg(calibration)
         .args(["--robot", "sim", "--json"])
-        .arg("--rgb")
-        .arg(scene("rgb.png"))
-        .arg("--depth")
-        .arg(scene("depth.png"))
-        .arg("--intrinsics")
-        .arg(scene("intrinsics.json"))
+        .args(sample_scene_frame_args())
         .arg("--log")
         .arg(log)
         .output()

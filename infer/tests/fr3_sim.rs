@@ -11,7 +11,9 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use graspmolmo_tests::franka_sim::{FrankaSim, SimOptions};
-use graspmolmo_tests::{fixture, proposer_checkpoint, read_mcap, sample_scene as scene};
+use graspmolmo_tests::{
+    fixture, proposer_checkpoint, read_mcap, sample_scene as scene, sample_scene_frame_args,
+};
 use serde_json::Value;
 
 use crate::bin;
@@ -116,12 +118,7 @@ fn execute(pred: &Path, log: Option<&Path>, env: &[(&str, &str)]) -> Command {
         .arg(calibration())
         .args(FR3)
         .args(["--yes", "--json"])
-        .arg("--rgb")
-        .arg(scene("rgb.png"))
-        .arg("--depth")
-        .arg(scene("depth.png"))
-        .arg("--intrinsics")
-        .arg(scene("intrinsics.json"));
+        .args(sample_scene_frame_args());
     if let Some(l) = log {
         c.arg("--log").arg(l);
     }

@@ -13,7 +13,9 @@ use std::time::{Duration, Instant};
 
 use graspmolmo_infer::api::{Base64, PredictRequest};
 use graspmolmo_infer::client::{Client, ClientError};
-use graspmolmo_tests::{fixture, sample_scene as scene};
+use graspmolmo_tests::{
+    fixture, sample_scene as scene, sample_scene_depth_args, sample_scene_frame_args,
+};
 use serde_json::Value;
 
 use crate::bin;
@@ -145,12 +147,7 @@ fn request(tasks: &[&str]) -> PredictRequest {
 }
 
 fn scene_args(c: &mut Command, tasks: &[&str]) {
-    c.arg("--rgb")
-        .arg(scene("rgb.png"))
-        .arg("--depth")
-        .arg(scene("depth.png"))
-        .arg("--intrinsics")
-        .arg(scene("intrinsics.json"))
+    c.args(sample_scene_frame_args())
         .arg("--grasps")
         .arg(scene("grasps.npy"))
         .arg("--json");
@@ -662,10 +659,7 @@ fn propose_answers_what_propose_json_prints() {
     let out: PathBuf = dir.path().join("grasps.npy");
     let o = bin()
         .arg("propose")
-        .arg("--depth")
-        .arg(scene("depth.png"))
-        .arg("--intrinsics")
-        .arg(scene("intrinsics.json"))
+        .args(sample_scene_depth_args())
         .arg("--camera-pose")
         .arg(scene("camera_pose.json"))
         .arg("--proposer-checkpoint")

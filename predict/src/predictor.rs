@@ -257,23 +257,12 @@ impl GraspPredictor {
         tasks: &[&str],
         candidates: &[&[CameraFromGrasp]],
     ) -> Result<Vec<Prediction>> {
-        self.predict_many_until(frame, tasks, candidates, &|| false)
+        self.predict_many_with(frame, tasks, candidates, &self.options, &|| false)
     }
 
-    /// [`predict_many`](Self::predict_many) that stops with `ModelError::Cancelled` once
+    /// [`predict_many`](Self::predict_many) with other settings than the loaded ones (a service
+    /// answering requests that each bring their own), stopping with `ModelError::Cancelled` once
     /// `cancelled` answers true (asked before the image encoding and every forward pass).
-    pub fn predict_many_until(
-        &self,
-        frame: FrameRef<'_>,
-        tasks: &[&str],
-        candidates: &[&[CameraFromGrasp]],
-        cancelled: &dyn Fn() -> bool,
-    ) -> Result<Vec<Prediction>> {
-        self.predict_many_with(frame, tasks, candidates, &self.options, cancelled)
-    }
-
-    /// [`predict_many_until`](Self::predict_many_until) with other settings than the loaded
-    /// ones (a service answering requests that each bring their own).
     pub fn predict_many_with(
         &self,
         frame: FrameRef<'_>,

@@ -49,6 +49,24 @@ pub fn test_device() -> candle_core::Device {
     }
 }
 
+/// `--rgb`, `--depth` and `--intrinsics` with the sample scene's files: a frame for the
+/// commands' tests.
+pub fn sample_scene_frame_args() -> Vec<std::ffi::OsString> {
+    let mut args = vec!["--rgb".into(), sample_scene("rgb.png").into()];
+    args.extend(sample_scene_depth_args());
+    args
+}
+
+/// `--depth` and `--intrinsics` with the sample scene's files (what the proposer reads).
+pub fn sample_scene_depth_args() -> Vec<std::ffi::OsString> {
+    vec![
+        "--depth".into(),
+        sample_scene("depth.png").into(),
+        "--intrinsics".into(),
+        sample_scene("intrinsics.json").into(),
+    ]
+}
+
 /// A path inside the fixture root.
 pub fn fixture(rel: impl AsRef<Path>) -> PathBuf {
     fixtures_dir().join(rel)

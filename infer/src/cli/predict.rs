@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::ValueEnum;
 use graspmolmo_data::RgbImage;
-use graspmolmo_infer::InferError;
+use graspmolmo_infer::{CandidateSource, InferError};
 
 use super::propose::{self, ProposerArgs};
 use super::{open_image, DtypeArg};
@@ -144,11 +144,11 @@ impl PredictCmd {
                         mask: None,
                     })
                     .map_err(InferError::from)?;
-                Candidates::Given(proposals.into_iter().map(|p| p.pose).collect())
+                CandidateSource::Given(vec![proposals.into_iter().map(|p| p.pose).collect()])
             }
-            None => Candidates::Propose {
+            None => CandidateSource::Propose {
+                options: proposer.options(),
                 pose: proposer.camera_pose()?,
-                args: Box::new(proposer),
             },
         };
         predict_and_report(
@@ -159,6 +159,7 @@ impl PredictCmd {
                 depth,
                 k,
                 candidates,
+                proposer,
             },
             &task,
             &predict,
@@ -186,12 +187,12 @@ impl DemoCmd {
             .decode()
             .map_err(InferError::from)?;
         let candidates = if propose {
-            Candidates::Propose {
+            CandidateSource::Propose {
+                options: proposer.options(),
                 pose: Some(proposer.camera_pose()?.unwrap_or(world_from_camera)),
-                args: Box::new(proposer),
             }
         } else {
-            Candidates::Given(candidates)
+            CandidateSource::Given(vec![candidates])
         };
         let mut predict = predict;
         if predict.out.is_none() {
@@ -205,6 +206,7 @@ impl DemoCmd {
                 depth,
                 k,
                 candidates,
+                proposer,
             },
             &task,
             &predict,
@@ -276,17 +278,9 @@ struct SceneFiles {
     rgb: RgbImage,
     depth: graspmolmo_data::DepthImage,
     k: graspmolmo_data::Intrinsics,
-    candidates: Candidates,
-}
-
-/// Where a prediction's candidates come from.
-enum Candidates {
-    Given(Vec<graspmolmo_data::CameraFromGrasp>),
-    /// Proposed by Contact-GraspNet on the frame's cloud.
-    Propose {
-        args: Box<ProposerArgs>,
-        pose: Option<graspmolmo_data::WorldFromCamera>,
-    },
+    candidates: CandidateSource,
+    /// The proposer's flags, loaded when `candidates` asks for proposals.
+    proposer: ProposerArgs,
 }
 
 /// Loads the model, runs the tasks, prints and writes the predictions; returns the exit code.
@@ -298,15 +292,14 @@ fn predict_and_report(
     args: &PredictArgs,
 ) -> anyhow::Result<u8> {
     use graspmolmo_data::{PromptTemplate, RgbdFrame};
-    use graspmolmo_infer::{
-        candidate_sets, CandidateSource, FrameRef, GraspPredictor, PredictOptions,
-    };
+    use graspmolmo_infer::{candidate_sets, FrameRef, GraspPredictor, PredictOptions};
     use graspmolmo_weights::hub::ModelSource;
     let SceneFiles {
         rgb,
         depth,
         k,
         candidates,
+        proposer,
     } = scene;
     let template = PromptTemplate::parse(&args.template).ok_or_else(|| InferError::Argument {
         what: "template",
@@ -314,19 +307,12 @@ fn predict_and_report(
     })?;
     let frame = RgbdFrame::new(rgb.clone(), depth.clone(), *k).map_err(InferError::from)?;
     let cloud = frame.cloud();
-    let (source, mut proposer) = match candidates {
-        Candidates::Given(c) => (CandidateSource::Given(vec![c.clone()]), None),
-        Candidates::Propose { args, pose } => {
-            let proposer = args.load()?;
-            let source = CandidateSource::Propose {
-                options: proposer.options.clone(),
-                pose: *pose,
-            };
-            (source, Some(proposer))
-        }
+    let mut proposer = match candidates {
+        CandidateSource::Given(_) => None,
+        CandidateSource::Propose { .. } => Some(proposer.load()?),
     };
     let (sets, run) = candidate_sets(
-        &source,
+        candidates,
         proposer.as_mut(),
         &cloud,
         "try a lower --threshold or give --grasps",

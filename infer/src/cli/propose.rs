@@ -51,7 +51,7 @@ impl ProposerArgs {
         }
     }
 
-    fn options(&self) -> ProposeOptions {
+    pub fn options(&self) -> ProposeOptions {
         self.request_options().to_options()
     }
 
