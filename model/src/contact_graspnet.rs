@@ -7,9 +7,9 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::error::{ModelError, Result};
 use crate::ops::MlpEpilogue;
 use crate::point_ops::{farthest_point_sample, knn3, radius_tables};
-use crate::{ModelError, Result};
 
 /// The network's fixed hyper-parameters (the package's `checkpoints/config.yaml`).
 #[derive(Debug, Clone, PartialEq)]

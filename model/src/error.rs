@@ -59,3 +59,5 @@ pub enum ModelError {
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
 }
+
+pub type Result<T> = std::result::Result<T, ModelError>;

@@ -26,12 +26,10 @@ pub use alloc::{
 pub use autograd::AutogradScope;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
 pub use dense::{bf16_kernels, Bf16Kernels};
-pub use error::ModelError;
+pub use error::{ModelError, Result};
 pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig, MID_CONFIG};
 pub use quantized::{DecoderWeights, Quantization, WeightFormat};
-
-pub type Result<T> = std::result::Result<T, ModelError>;
 
 /// Picks the compute device: CUDA or Metal device 0 when that feature is built and a device is
 /// present, the CPU otherwise.

@@ -472,7 +472,7 @@ mod tests {
                 rel_err(&got, &want)
             );
         }
-        let _scope = crate::AutogradScope::enter();
+        let _scope = crate::autograd::AutogradScope::enter();
         assert!(
             linear(&x, &w, None).unwrap().is_none(),
             "gradients keep candle's ops"

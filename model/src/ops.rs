@@ -712,7 +712,7 @@ mod bf16_tests {
         let x = values(8, 1.0, 6).to_dtype(DType::F32).unwrap();
         let w = values(8, 1.0, 8).to_dtype(DType::F32).unwrap();
         assert!(rms_norm(&x, &w, 1e-6).unwrap().is_none());
-        let _scope = crate::AutogradScope::enter();
+        let _scope = crate::autograd::AutogradScope::enter();
         let b = values(8, 1.0, 7);
         let composed = (&b * candle_nn::ops::sigmoid(&(&b * 1.702).unwrap()).unwrap()).unwrap();
         assert_eq!(max_abs_diff(&quick_gelu(&b).unwrap(), &composed), 0.0);
