@@ -23,7 +23,7 @@ fi
 nvidia-smi -L
 export GRASPMOLMO_TEST_DEVICE=cuda
 t0=$(date +%s)
-cargo test --locked -p graspmolmo-tests --features graspmolmo-model/cuda --test integration molmo_parity::
+cargo test --locked -p graspmolmo-model --features graspmolmo-model/cuda --test integration molmo_parity::
 cargo test --locked -p graspmolmo-train --features nccl --test integration parity::
 # The CLI picks the GPU by itself (a cuda build's default device): the pointer fixture's answer.
 cargo test --locked -p graspmolmo-infer --features graspmolmo-model/cuda --test integration predict::

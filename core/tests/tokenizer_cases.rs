@@ -1,6 +1,6 @@
 //! Tokenization equals the reference on every case of `tokenizer/tokenization_cases.json`.
 
-use graspmolmo_data::{MolmoTokenizer, SpecialTokens};
+use graspmolmo_core::{MolmoTokenizer, SpecialTokens};
 use graspmolmo_tests::{fixture, read_json};
 
 #[test]

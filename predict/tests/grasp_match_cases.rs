@@ -1,7 +1,7 @@
 //! The matcher reproduces GraspMolmo's `depth_to_pc`, `get_grasp_points` and `pred_grasp` on every
 //! case of `grasp-match/` (points within 1e-6, pixels within 1e-4, indices exact).
 
-use graspmolmo_data::{parse_point, DepthImage};
+use graspmolmo_core::{parse_point, DepthImage};
 use graspmolmo_predict::matcher::{match_grasp, CloudIndex, MatchOptions, PointSource};
 use graspmolmo_tests::grasp_match::Fixture;
 use graspmolmo_tests::read_json;

@@ -1,9 +1,9 @@
 //! Point parsing equals GraspMolmo's `parse_point` on every case of `grasp-match/grasp_cases.json`.
 
-use graspmolmo_data::points::{
+use graspmolmo_core::points::{
     grasp_description, graspmolmo_target, parse_points, points_to_text_escaped,
 };
-use graspmolmo_data::{parse_point, Point, PointParse};
+use graspmolmo_core::{parse_point, Point, PointParse};
 use graspmolmo_tests::{json_f64, read_json, same_f64};
 
 #[test]

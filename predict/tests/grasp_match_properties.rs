@@ -2,8 +2,8 @@
 //! clouds and grasps, with points placed exactly on box faces and duplicated points (ties); and
 //! the matcher's typed errors.
 
-use graspmolmo_data::geometry::{read_grasps, CameraFromGrasp, GripperGeometry};
-use graspmolmo_data::{DataError, DepthImage, Intrinsics, PointCloud, RgbImage, RgbdFrame};
+use graspmolmo_core::geometry::{read_grasps, CameraFromGrasp, GripperGeometry};
+use graspmolmo_core::{DataError, DepthImage, Intrinsics, PointCloud, RgbImage, RgbdFrame};
 use graspmolmo_predict::matcher::{match_grasp, CloudIndex, MatchError, MatchOptions, PointSource};
 use proptest::prelude::*;
 
@@ -303,12 +303,12 @@ fn input_errors_are_typed() {
         "{err}"
     );
     // A valid .npy of the wrong shape.
-    let bytes = graspmolmo_data::npy::encode_f64(&bad, &[2, 3], &[0.0; 6]).unwrap();
+    let bytes = graspmolmo_core::npy::encode_f64(&bad, &[2, 3], &[0.0; 6]).unwrap();
     std::fs::write(&bad, bytes).unwrap();
     let err = read_grasps(&bad).unwrap_err();
     assert!(err.to_string().contains("[N, 4, 4]"), "{err}");
     // Truncated data.
-    let mut bytes = graspmolmo_data::npy::encode_f64(&bad, &[1, 4, 4], &[0.0; 16]).unwrap();
+    let mut bytes = graspmolmo_core::npy::encode_f64(&bad, &[1, 4, 4], &[0.0; 16]).unwrap();
     bytes.truncate(bytes.len() - 8);
     std::fs::write(&bad, bytes).unwrap();
     assert!(matches!(
@@ -324,7 +324,7 @@ fn input_errors_are_typed() {
     m[16] = 3.0;
     std::fs::write(
         &bad,
-        graspmolmo_data::npy::encode_f64(&bad, &[2, 4, 4], &m).unwrap(),
+        graspmolmo_core::npy::encode_f64(&bad, &[2, 4, 4], &m).unwrap(),
     )
     .unwrap();
     let err = read_grasps(&bad).unwrap_err();

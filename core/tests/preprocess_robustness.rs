@@ -1,7 +1,7 @@
 //! Odd images and prompts: converted or rejected with a clear error, never a panic; and the layout
 //! invariants of the spec hold for every image size.
 
-use graspmolmo_data::{DataError, Processor, RgbImage};
+use graspmolmo_core::{DataError, Processor, RgbImage};
 use graspmolmo_tests::fixture;
 use proptest::prelude::*;
 

@@ -6,8 +6,8 @@
 use std::collections::{BTreeSet, HashMap};
 
 use candle_core::{DType, Device, Tensor};
-use graspmolmo_data::geometry::{franka_hand_from_acronym, tcp_from_acronym, World};
-use graspmolmo_data::{Intrinsics, Transform};
+use graspmolmo_core::geometry::{franka_hand_from_acronym, tcp_from_acronym, World};
+use graspmolmo_core::{Intrinsics, Transform};
 use graspmolmo_model::contact_graspnet::edge_table;
 use graspmolmo_model::{CgnOutput, ContactGraspNet, FpsSampling};
 use graspmolmo_tests::{assert_close, fixture, proposer_checkpoint, read_json};
@@ -168,7 +168,7 @@ fn check_preprocessing(fx: &Tensors, case: &str) {
     let uv = fx.i64s(case, "pixel_uv");
     let depth = fx.f32s(case, "depth");
     let t = fx.f64s(case, "T_world_cam");
-    let world_from_cam: Transform<World, graspmolmo_data::geometry::Camera> =
+    let world_from_cam: Transform<World, graspmolmo_core::geometry::Camera> =
         Transform::from_matrix(
             [0, 1, 2, 3].map(|i| [t[4 * i], t[4 * i + 1], t[4 * i + 2], t[4 * i + 3]]),
         )
@@ -211,7 +211,7 @@ fn check_topk(fx: &Tensors, case: &str, out: &CgnOutput) {
     assert_eq!(ours, want, "{case} topk_idx (as a set)");
     let mean = fx.f64s(case, "mean_world");
     let t = fx.f64s(case, "T_world_cam");
-    let world_from_cam: graspmolmo_data::WorldFromCamera = Transform::from_matrix(
+    let world_from_cam: graspmolmo_core::WorldFromCamera = Transform::from_matrix(
         [0, 1, 2, 3].map(|i| [t[4 * i], t[4 * i + 1], t[4 * i + 2], t[4 * i + 3]]),
     )
     .unwrap();
@@ -233,8 +233,8 @@ fn check_topk(fx: &Tensors, case: &str, out: &CgnOutput) {
         for i in 0..3 {
             m[i][3] += mean[i];
         }
-        let world: graspmolmo_data::geometry::WorldFromGrasp = Transform::from_matrix_unchecked(m);
-        let cam = graspmolmo_data::geometry::world_to_camera(&world_from_cam, &world);
+        let world: graspmolmo_core::geometry::WorldFromGrasp = Transform::from_matrix_unchecked(m);
+        let cam = graspmolmo_core::geometry::world_to_camera(&world_from_cam, &world);
         let mats = [
             world.m,
             cam.m,

@@ -2,8 +2,8 @@
 //! (ids, indices and masks exact, pixels within 1e-5) and on the resize unit cases (1e-6).
 
 use candle_core::{DType, Tensor};
-use graspmolmo_data::preprocess::{resize_and_pad, resize_tf_antialias, select_tiling};
-use graspmolmo_data::{Processor, ProcessorConfig, RgbImage};
+use graspmolmo_core::preprocess::{resize_and_pad, resize_tf_antialias, select_tiling};
+use graspmolmo_core::{Processor, ProcessorConfig, RgbImage};
 use graspmolmo_tests::{fixture, load_safetensors as load, read_json};
 
 fn flat<T: candle_core::WithDType>(t: &Tensor, dtype: DType) -> Vec<T> {

@@ -1,11 +1,11 @@
 //! Frame conventions of docs/design/graspmolmo-pipeline.md §1.4-1.5 and the training token format of
 //! docs/design/molmo-model.md §12.2.
 
-use graspmolmo_data::geometry::{
+use graspmolmo_core::geometry::{
     from_taskgrasp, opengl_to_opencv, world_to_camera, Camera, TaskGraspFrame, Transform, World,
 };
-use graspmolmo_data::prompt::training_tokens;
-use graspmolmo_data::{Intrinsics, MolmoTokenizer};
+use graspmolmo_core::prompt::training_tokens;
+use graspmolmo_core::{Intrinsics, MolmoTokenizer};
 use graspmolmo_tests::fixture;
 
 fn close(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> bool {
@@ -52,7 +52,7 @@ fn world_grasps_come_into_the_camera_frame() {
     // OpenCV y (down) and z (forward) are the negated OpenGL y and z.
     assert_eq!(cam.axis(1), [0.0, 0.0, -1.0]);
     assert_eq!(cam.axis(2), [0.0, 1.0, 0.0]);
-    let g_world: Transform<World, graspmolmo_data::geometry::Grasp> = Transform::from_parts(
+    let g_world: Transform<World, graspmolmo_core::geometry::Grasp> = Transform::from_parts(
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         [0.1, 0.5, 0.4],
     );

@@ -1,0 +1,6 @@
+//! Integration tests of graspmolmo-weights: the HTTPS client against loopback servers against the reference fixtures (`tests/fixtures`, or the
+//! folder named by `GRASPMOLMO_FIXTURES`; the helpers are `graspmolmo-tests`').
+//! One test binary for this crate (each file below is a module), so the suite links once per
+//! crate instead of once per file; run one file's tests with `cargo test -p graspmolmo-weights --test integration FILE::`.
+
+mod https;
