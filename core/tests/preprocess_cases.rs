@@ -4,7 +4,9 @@
 use candle_core::{DType, Tensor};
 use graspmolmo_core::preprocess::{resize_and_pad, resize_tf_antialias, select_tiling};
 use graspmolmo_core::{Processor, ProcessorConfig, RgbImage};
-use graspmolmo_tests::{fixture, load_safetensors as load, read_json};
+use graspmolmo_tests::{
+    fixture, load_safetensors as load, max_abs_diff_f32 as max_abs_diff, read_json,
+};
 
 fn flat<T: candle_core::WithDType>(t: &Tensor, dtype: DType) -> Vec<T> {
     t.to_dtype(dtype)
@@ -17,14 +19,6 @@ fn flat<T: candle_core::WithDType>(t: &Tensor, dtype: DType) -> Vec<T> {
 
 fn processor() -> Processor {
     Processor::from_dir(fixture("molmo-tiny")).unwrap()
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 #[test]

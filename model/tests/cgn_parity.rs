@@ -10,7 +10,9 @@ use graspmolmo_core::geometry::{franka_hand_from_acronym, tcp_from_acronym, Worl
 use graspmolmo_core::{Intrinsics, Transform};
 use graspmolmo_model::contact_graspnet::edge_table;
 use graspmolmo_model::{CgnOutput, ContactGraspNet, FpsSampling};
-use graspmolmo_tests::{assert_close, fixture, proposer_checkpoint, read_json};
+use graspmolmo_tests::{
+    assert_close, fixture, max_abs_diff_f32 as max_abs_diff, proposer_checkpoint, read_json,
+};
 
 struct Tensors(HashMap<String, Tensor>);
 
@@ -71,14 +73,6 @@ fn tensor_f32(t: &Tensor) -> Vec<f32> {
 
 fn points3(v: &[f32]) -> Vec<[f32; 3]> {
     v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 /// Compares a raw ball-query table with the fixture's -1-padded [M, 64] table.

@@ -147,6 +147,15 @@ pub fn f32s(t: &candle_core::Tensor) -> Vec<f32> {
         .unwrap_or_else(|e| panic!("tensor to f32: {e}"))
 }
 
+/// The largest absolute difference of two slices of one length (panics on another length).
+pub fn max_abs_diff_f32(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
 /// The largest absolute difference of two tensors of one shape, compared in f32.
 pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
     let f = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32);
