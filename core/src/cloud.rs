@@ -178,14 +178,25 @@ impl DepthImage {
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { width, height });
         }
-        Ok(Self {
+        Ok(Self::from_u16(width, height, values, scale))
+    }
+
+    /// Raw 16-bit depth units (row-major, `width * height` of them) times `scale` metres, the
+    /// conversion every 16-bit source shares (PNG files, the ROS node's 16UC1 images).
+    pub fn from_u16(
+        width: usize,
+        height: usize,
+        values: impl IntoIterator<Item = u16>,
+        scale: f64,
+    ) -> Self {
+        Self {
             width,
             height,
             data: values
                 .into_iter()
                 .map(|v| (v as f64 * scale) as f32)
                 .collect(),
-        })
+        }
     }
 
     /// `depth_to_pc`: every pixel with depth > 0 (NaN dropped; +inf kept as the reference keeps it),

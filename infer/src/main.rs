@@ -67,6 +67,12 @@ enum Command {
         after_help = "Binds 127.0.0.1:8080 unless told otherwise. Answers: 400 a malformed request (the JSON error names the field), 401 no or wrong bearer token (with --token-file), 413 a body over --max-body, 501 proposing without a proposer checkpoint, 503 queue full or the model still loading (with Retry-After), 504 no answer within --request-timeout (the work is dropped). SIGTERM or Ctrl-C: stop accepting, finish what is in flight, exit 0. Exit codes: 0 stopped cleanly, 1 failure, 2 bad input (the address, the model, the token file)."
     )]
     Serve(cli::serve::ServeCmd),
+    /// Run the predictor as a ROS 2 node: RGB, aligned depth, camera info and a task in; the chosen
+    /// grasp (PoseStamped), the ranking, the description, an overlay and RViz markers out.
+    #[command(
+        after_help = "Inputs (RealSense driver names; rename with -r FROM:=TO): /camera/color/image_raw (sensor_msgs/Image rgb8/bgr8), /camera/aligned_depth_to_color/image_raw (16UC1 mm or 32FC1 m), /camera/color/camera_info, /graspmolmo/task (std_msgs/String), with --candidates topic /graspmolmo/candidates (geometry_msgs/PoseArray, camera frame). Outputs: /graspmolmo/grasp, /graspmolmo/ranked, /graspmolmo/description, /graspmolmo/overlay, /graspmolmo/markers, and a diagnostic_msgs/DiagnosticArray per task on /diagnostics (ERROR with the reason for bad input; the node goes on). ROS_DOMAIN_ID selects the domain. No ROS installation is needed. SIGTERM or Ctrl-C stops it. Exit codes: 0 stopped, 1 failure, 2 bad input (the model, a name)."
+    )]
+    Ros2(cli::ros2::Ros2Cmd),
     /// Write a copy of a model with its decoder weight-only quantized (q8 or q4), loadable with
     /// --model like the original.
     #[command(after_help = EXIT_CODES)]
@@ -100,6 +106,7 @@ fn run(command: Command) -> anyhow::Result<u8> {
         Command::SampleScene(c) => c.run(),
         Command::Match(c) => c.run(),
         Command::Serve(c) => c.run(),
+        Command::Ros2(c) => c.run(),
         Command::Quantize(c) => c.run(),
         Command::Datagen(c) => c.run(),
         Command::Bench(c) => c.run(),

@@ -11,6 +11,7 @@ mod execute;
 mod fr3_sim;
 mod predict;
 mod propose;
+mod ros2;
 mod serve;
 
 /// The `graspmolmo` binary this crate built, for the modules' command-line tests.

@@ -7,6 +7,38 @@ use graspmolmo_core::raster::{disc, line};
 use graspmolmo_core::{CameraFromGrasp, GripperGeometry, Intrinsics, RgbImage};
 
 use crate::matcher::{CandidateMatch, MIN_Z};
+use crate::predictor::{Outcome, Prediction};
+
+/// The overlay of a prediction, as `predict --out` writes it and the ROS node publishes it:
+/// `proposals` (when the candidates were proposed here) under the match of
+/// [`draw_match`]: the ranked candidates, the chosen grasp and the predicted point.
+pub fn draw_prediction(
+    rgb: &RgbImage,
+    k: &Intrinsics,
+    prediction: &Prediction,
+    proposals: Option<&[CameraFromGrasp]>,
+    gripper: &GripperGeometry,
+) -> RgbImage {
+    let (ranking, chosen) = match &prediction.outcome {
+        Outcome::Chosen { ranking, pose, .. } => (
+            ranking.as_slice(),
+            Some(CameraFromGrasp::from_matrix_unchecked(*pose)),
+        ),
+        Outcome::NoPoint { .. } => (&[][..], None),
+    };
+    let base = match proposals {
+        Some(p) => draw_grasps(rgb, k, p, gripper),
+        None => rgb.clone(),
+    };
+    draw_match(
+        &base,
+        k,
+        ranking,
+        chosen.as_ref(),
+        prediction.point.as_ref().and_then(|q| q.pixel),
+        gripper,
+    )
+}
 
 const RED: [u8; 3] = [230, 40, 40];
 const BLUE: [u8; 3] = [40, 90, 255];

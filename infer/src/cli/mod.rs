@@ -19,6 +19,7 @@ pub mod predict;
 pub mod propose;
 pub mod quantize;
 pub mod robot;
+pub mod ros2;
 pub mod sample_scene;
 pub mod serve;
 

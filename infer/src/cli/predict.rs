@@ -376,31 +376,10 @@ fn report(
         };
         graspmolmo_weights::fsutil::write_atomic(&out.join("prediction.json"), &json)
             .map_err(InferError::from)?;
+        let poses: Option<Vec<_>> = proposals.map(|props| props.iter().map(|p| p.pose).collect());
         for (i, p) in preds.iter().enumerate() {
-            let (ranking, chosen) = match &p.outcome {
-                Outcome::Chosen { ranking, pose, .. } => (
-                    ranking.as_slice(),
-                    Some(graspmolmo_data::CameraFromGrasp::from_matrix_unchecked(
-                        *pose,
-                    )),
-                ),
-                Outcome::NoPoint { .. } => (&[][..], None),
-            };
-            let base = match proposals {
-                Some(props) => {
-                    let poses: Vec<_> = props.iter().map(|p| p.pose).collect();
-                    graspmolmo_infer::draw::draw_grasps(rgb, k, &poses, &gripper)
-                }
-                None => rgb.clone(),
-            };
-            let drawn = graspmolmo_infer::draw::draw_match(
-                &base,
-                k,
-                ranking,
-                chosen.as_ref(),
-                p.point.as_ref().and_then(|q| q.pixel),
-                &gripper,
-            );
+            let drawn =
+                graspmolmo_infer::draw::draw_prediction(rgb, k, p, poses.as_deref(), &gripper);
             let name = if i == 0 {
                 "overlay.png".to_string()
             } else {
