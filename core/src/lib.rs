@@ -5,6 +5,7 @@
 //! files (`npy`), the point syntax of Molmo and GraspMolmo answers (`points`), Molmo's tokenizer
 //! (`tokenizer`), prompt templates and training tokens (`prompt`), the exact Molmo image
 //! preprocessing (`preprocess`), Molmo's data formatter (`formatter`), atomic writes (`fsutil`),
+//! folder locks between processes (`lock`),
 //! content hashes (`hash`),
 //! the seeded generator (`rng`), the built-in sample scene (`sample_scene`), the binaries' logging
 //! setup (`logging`), and the errors of all of them (`error`).
@@ -19,6 +20,7 @@ pub mod grasp_points;
 pub mod hand;
 pub mod hash;
 pub mod image;
+pub mod lock;
 pub mod logging;
 pub mod npy;
 pub mod points;

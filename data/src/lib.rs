@@ -9,8 +9,8 @@ pub mod datagen;
 pub mod datasets;
 
 pub use graspmolmo_core::{
-    chart, cloud, error, formatter, fsutil, geometry, grasp_points, hand, hash, image, logging,
-    npy, points, preprocess, prompt, raster, rng, sample_scene, tokenizer, vec3,
+    chart, cloud, error, formatter, fsutil, geometry, grasp_points, hand, hash, image, lock,
+    logging, npy, points, preprocess, prompt, raster, rng, sample_scene, tokenizer, vec3,
 };
 pub use graspmolmo_core::{
     parse_point, CameraFromGrasp, DataError, DepthImage, DepthOptions, GripperGeometry, Intrinsics,

@@ -36,6 +36,9 @@ impl Molmo {
         device: &Device,
     ) -> Result<Self> {
         let dir = dir.as_ref();
+        // A folder with its own checksums (a training checkpoint) is checked file by file
+        // before anything is read from it.
+        graspmolmo_weights::checksums::verify(dir)?;
         let cfg = Config::from_file(dir.join("config.json"))?;
         let gguf = dir.join(QUANTIZED_FILE);
         if gguf.is_file() {

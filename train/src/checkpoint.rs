@@ -194,6 +194,8 @@ pub fn save(
         })?;
         std::fs::write(&spath, json).map_err(io(&spath))?;
         fsync(&spath)?;
+        // Last: the sha256 of every file, which resume and every model load check.
+        graspmolmo_weights::checksums::write(&partial)?;
         if target.exists() {
             std::fs::remove_dir_all(&target).map_err(io(&target))?;
         }
@@ -425,6 +427,34 @@ pub fn latest(root: &Path) -> Option<PathBuf> {
         }
     }
     best.map(|(_, p)| p)
+}
+
+/// The newest complete checkpoint under `root` whose files match their recorded sha256
+/// (`checksums.json`; older checkpoints without one are taken as they are): a damaged one is
+/// skipped with a warning naming its bad file, and the one before it is tried.
+pub fn latest_verified(root: &Path) -> Option<PathBuf> {
+    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(root)
+        .ok()?
+        .flatten()
+        .filter_map(|e| {
+            let step = parse_step_dir_name(&e.file_name().to_string_lossy())?;
+            e.path()
+                .join(STATE_FILE)
+                .is_file()
+                .then(|| (step, e.path()))
+        })
+        .collect();
+    steps.sort_by_key(|s| std::cmp::Reverse(s.0));
+    for (_, dir) in steps {
+        match graspmolmo_weights::checksums::verify(&dir) {
+            Ok(_) => return Some(dir),
+            Err(e) => tracing::warn!(
+                "checkpoint {} is damaged ({e}); resuming from the one before it",
+                dir.display()
+            ),
+        }
+    }
+    None
 }
 
 /// Deletes all but the newest `keep` complete checkpoints, and stale partial folders.

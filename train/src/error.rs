@@ -26,6 +26,9 @@ pub enum TrainError {
         #[source]
         source: std::io::Error,
     },
+    /// The run folder is another process's (or cannot be locked).
+    #[error(transparent)]
+    Lock(#[from] graspmolmo_data::lock::LockError),
     #[error(transparent)]
     DataPipeline(#[from] graspmolmo_data::DataError),
     #[error(transparent)]

@@ -456,6 +456,7 @@ fn main() -> ExitCode {
                     | TrainError::DataPipeline(_)
                     | TrainError::Weights(_)
                     | TrainError::Checkpoint { .. }
+                    | TrainError::Lock(_)
                     | TrainError::Distributed(_),
                 ) => 2,
                 _ => 1,

@@ -61,6 +61,8 @@ pub struct Run {
     pub skipped: u64,
     pub tokens_seen: f64,
     device: Device,
+    /// Rank 0's lock on `run.out` (graspmolmo_data::lock): no second run writes into it.
+    _lock: Option<graspmolmo_data::lock::FolderLock>,
 }
 
 /// The configured sources, in config order.
@@ -134,6 +136,20 @@ impl Run {
         comm: Box<dyn Collective>,
     ) -> Result<Self> {
         cfg.check()?;
+        let lock = match comm.rank() {
+            0 => {
+                let l =
+                    graspmolmo_data::lock::FolderLock::acquire(&cfg.run.out, "graspmolmo-train")?;
+                if let Some(h) = &l.took_over {
+                    tracing::warn!(
+                        "took over the lock of {} left by {h}, which ended without releasing it",
+                        cfg.run.out.display()
+                    );
+                }
+                Some(l)
+            }
+            _ => None,
+        };
         let sources = build_sources(&cfg)?;
         let lens: Vec<usize> = sources.iter().map(|s| s.len()).collect();
         let weights = crate::data::mixture_weights(&cfg.data, &lens)?;
@@ -152,13 +168,17 @@ impl Run {
         let ckpt_root = cfg.run.out.join("checkpoints");
         let resume_dir = match resume {
             None => None,
-            Some(p) if p.join(checkpoint::STATE_FILE).is_file() => Some(p.to_path_buf()),
+            Some(p) if p.join(checkpoint::STATE_FILE).is_file() => {
+                // A checkpoint named on the command line: a damaged file is an error naming it.
+                graspmolmo_weights::checksums::verify(p)?;
+                Some(p.to_path_buf())
+            }
             Some(p) => Some(
-                checkpoint::latest(&p.join("checkpoints"))
-                    .or_else(|| checkpoint::latest(p))
+                checkpoint::latest_verified(&p.join("checkpoints"))
+                    .or_else(|| checkpoint::latest_verified(p))
                     .ok_or_else(|| TrainError::Checkpoint {
                         path: p.to_path_buf(),
-                        reason: "no complete checkpoint to resume from".into(),
+                        reason: "no complete (and undamaged) checkpoint to resume from".into(),
                     })?,
             ),
         };
@@ -263,6 +283,7 @@ impl Run {
             skipped,
             tokens_seen,
             device: device.clone(),
+            _lock: lock,
         })
     }
 

@@ -447,3 +447,78 @@ fn the_example_pointing_configs_are_valid() {
         );
     }
 }
+
+/// Two runs on one folder: the second is refused, naming the holder's PID and host; once the
+/// first is gone the folder is free again (a holder killed outright leaves its record but no
+/// lock, which `FolderLock`'s own tests show being taken over).
+#[test]
+fn a_second_run_on_one_folder_is_refused_naming_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = config(
+        dir.path(),
+        "",
+        "max_steps = 1\nbatch_size = 1\ncheckpoint_every = 1",
+    );
+    let cfg = RunConfig::from_file(&cfg_path).unwrap();
+    let first = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
+    let Err(e) = Run::new(cfg.clone(), None, &Device::Cpu) else {
+        panic!("two runs shared one run folder");
+    };
+    let msg = e.to_string();
+    assert!(
+        matches!(e, TrainError::Lock(_))
+            && msg.contains("in use by graspmolmo-train")
+            && msg.contains(&format!("PID {}", std::process::id()))
+            && msg.contains(&graspmolmo_data::lock::host_name()),
+        "{msg}"
+    );
+    drop(first);
+    let again = Run::new(cfg, None, &Device::Cpu).unwrap();
+    drop(again);
+}
+
+/// Every checkpoint records its files' sha256: a flipped byte in the newest one is found by
+/// name when a model is loaded from it (what `predict --model` does), and `--resume` of the
+/// run folder falls back to the checkpoint before it.
+#[test]
+fn a_flipped_byte_is_named_on_load_and_resume_falls_back_to_the_previous_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = config(
+        dir.path(),
+        "",
+        "max_steps = 2\nbatch_size = 1\ncheckpoint_every = 1\nkeep_last = 4",
+    );
+    let cfg = RunConfig::from_file(&cfg_path).unwrap();
+    let mut run = Run::new(cfg.clone(), None, &Device::Cpu).unwrap();
+    run.train(None, false).unwrap();
+    drop(run);
+    let root = dir.path().join("out/checkpoints");
+    let newest = root.join(checkpoint::step_dir_name(2));
+    assert!(newest
+        .join(graspmolmo_weights::checksums::CHECKSUMS_FILE)
+        .is_file());
+    // Both load before the damage.
+    graspmolmo_model::Molmo::from_dir(&newest, DType::F32, &Device::Cpu).unwrap();
+    let weights = newest.join("model.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let i = bytes.len() - 100;
+    bytes[i] ^= 0x01;
+    std::fs::write(&weights, bytes).unwrap();
+    let Err(e) = graspmolmo_model::Molmo::from_dir(&newest, DType::F32, &Device::Cpu) else {
+        panic!("a checkpoint with a flipped byte loaded");
+    };
+    let msg = e.to_string();
+    assert!(
+        msg.contains("model.safetensors") && msg.contains("sha256"),
+        "{msg}"
+    );
+    // Resuming the run folder: the damaged step 2 is skipped, step 1 resumes.
+    let resumed = Run::new(cfg.clone(), Some(&dir.path().join("out")), &Device::Cpu).unwrap();
+    assert_eq!(resumed.step(), 1);
+    drop(resumed);
+    // Resuming the damaged checkpoint by name is an error naming the file.
+    let Err(e) = Run::new(cfg, Some(&newest), &Device::Cpu) else {
+        panic!("resumed from a damaged checkpoint");
+    };
+    assert!(e.to_string().contains("model.safetensors"), "{e}");
+}

@@ -145,10 +145,12 @@ impl RunArgs {
             }
             .into());
         }
-        std::fs::create_dir_all(&out).map_err(|e| InferError::Argument {
-            what: "out",
-            why: format!("cannot create {}: {e}", out.display()),
-        })?;
+        // One generator per output folder (a second one would write the same scenes and CSVs).
+        let _lock = graspmolmo_data::lock::FolderLock::acquire(&out, "graspmolmo datagen")
+            .map_err(|e| InferError::Argument {
+                what: "out",
+                why: e.to_string(),
+            })?;
         let cfg = DatagenConfig {
             scenes,
             seed: self.seed,

@@ -69,6 +69,10 @@ impl QuantizeCmd {
             QuantArg::Q8 => Quantization::Q8,
             QuantArg::Q4 => Quantization::Q4,
         };
+        // One writer per output: a second quantize of the same --out is refused by name.
+        let _lock =
+            graspmolmo_data::lock::FolderLock::acquire_beside(&self.out, "graspmolmo quantize")
+                .map_err(|e| bad_arg("--out", e.to_string()))?;
         if self.out.exists() {
             return Err(bad_arg(
                 "--out",
@@ -107,7 +111,12 @@ impl QuantizeCmd {
             {
                 let entry = entry?;
                 let file_name = entry.file_name().to_string_lossy().into_owned();
-                if !entry.file_type()?.is_file() || is_weights(&file_name) {
+                // The source's own checksums (a training checkpoint's) list its dense weights, which
+                // the copy does not have.
+                if !entry.file_type()?.is_file()
+                    || is_weights(&file_name)
+                    || file_name == graspmolmo_weights::checksums::CHECKSUMS_FILE
+                {
                     continue;
                 }
                 std::fs::copy(entry.path(), tmp.join(&file_name))
