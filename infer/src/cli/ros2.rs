@@ -143,6 +143,16 @@ impl Ros2Cmd {
                     }
                 })?;
         }
+        eprintln!(
+            "ROS 2 node {}{}{} on domain {}: tasks on {}, grasps on {}, errors on {} (Ctrl-C stops it; -v logs each task)",
+            config.namespace.trim_end_matches('/'),
+            if config.namespace.ends_with('/') { "" } else { "/" },
+            config.name,
+            config.domain_id,
+            config.topics.task,
+            config.topics.grasp,
+            config.topics.diagnostics,
+        );
         graspmolmo_ros2::run(&config, &predictor, proposer, stop).map_err(|e| match e {
             graspmolmo_ros2::Ros2Error::Predict(ie) => anyhow::Error::from(ie),
             other => bad("ros2", other.to_string()).into(),
