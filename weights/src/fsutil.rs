@@ -117,3 +117,68 @@ pub fn download_to(
     std::fs::rename(&tmp, path).map_err(io)?;
     Ok(total)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A body that arrives in small pieces, so that concurrent downloads overlap.
+    struct Slow<'a> {
+        data: &'a [u8],
+        at: usize,
+    }
+
+    impl std::io::Read for Slow<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            let n = buf.len().min(4096).min(self.data.len() - self.at);
+            buf[..n].copy_from_slice(&self.data[self.at..self.at + n]);
+            self.at += n;
+            Ok(n)
+        }
+    }
+
+    /// Eight downloads of one file into one cache path at once, and a ninth whose bytes are
+    /// corrupt: one complete, verified file is left, and no temporary file.
+    #[test]
+    fn concurrent_downloads_of_one_file_leave_one_verified_copy() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("model.safetensors");
+        let good: Vec<u8> = (0..200_000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let mut bad = good.clone();
+        bad[100_000] ^= 1;
+        let sha = graspmolmo_core::hash::sha256_hex(&good);
+        let results: Vec<Result<u64>> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..9)
+                .map(|i| {
+                    let (target, sha) = (&target, &sha);
+                    let body = if i == 4 { &bad } else { &good };
+                    s.spawn(move || {
+                        download_to(
+                            Slow { data: body, at: 0 },
+                            target,
+                            Some(body.len() as u64),
+                            "test",
+                            Some(sha),
+                        )
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (i, r) in results.iter().enumerate() {
+            match (i, r) {
+                (4, Err(WeightsError::Checksum { .. })) => {}
+                (4, other) => panic!("the corrupt download gave {other:?}"),
+                (_, Ok(n)) => assert_eq!(*n, good.len() as u64),
+                (_, Err(e)) => panic!("download {i} failed: {e}"),
+            }
+        }
+        assert_eq!(std::fs::read(&target).unwrap(), good);
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(left, vec!["model.safetensors".to_string()], "{left:?}");
+    }
+}
