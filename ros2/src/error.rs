@@ -18,6 +18,9 @@ pub enum Ros2Error {
     /// A DDS entity (context, node, topic, publisher, subscription) could not be created.
     #[error("cannot create the {what}: {why}")]
     Create { what: String, why: String },
+    /// The model answered without a usable point (the reason, and the answer).
+    #[error("the model's answer has no point: {reason} (answer: {answer:?})")]
+    NoPoint { reason: String, answer: String },
     #[error(transparent)]
     Predict(#[from] InferError),
 }

@@ -122,9 +122,11 @@ impl Topics {
     /// Applies remapping rules to the default names (`FROM` with or without its leading `/`);
     /// a rule whose `FROM` is none of the node's topics is an error listing them.
     pub fn remap(&mut self, rules: &[Remap]) -> Result<()> {
-        let defaults = Topics::default();
-        let mut known = defaults.clone();
-        let names: Vec<String> = known.entries_mut().iter().map(|s| s.to_string()).collect();
+        let names: Vec<String> = Topics::default()
+            .entries_mut()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         for rule in rules {
             let from = absolute(&rule.from);
             let Some(i) = names.iter().position(|n| *n == from) else {
@@ -508,10 +510,13 @@ struct Answerer<'a> {
     node: &'a str,
 }
 
-/// One answered task: the frame's header and what was chosen.
+/// One answered task: the frame's header and what was chosen (`index` into `candidates`, and
+/// the matcher's ranking).
 struct Answer {
     header: Header,
     prediction: Prediction,
+    index: usize,
+    ranking: Vec<graspmolmo_predict::matcher::CandidateMatch>,
     candidates: Vec<CameraFromGrasp>,
     rgb: graspmolmo_core::RgbImage,
     intrinsics: graspmolmo_core::Intrinsics,
@@ -523,6 +528,7 @@ impl Answerer<'_> {
         tracing::info!("task {task:?}");
         match self.predict(task, proposer) {
             Ok(a) => self.publish(task, a),
+            // Bad input, no frame, an answer without a point: said, and the node goes on.
             Err(e) => {
                 let why = e.to_string();
                 tracing::warn!("task {task:?}: {why}");
@@ -631,9 +637,20 @@ impl Answerer<'_> {
             task,
             &candidates,
         )?;
+        let (index, ranking) = match &prediction.outcome {
+            Outcome::Chosen { index, ranking, .. } => (*index, ranking.clone()),
+            Outcome::NoPoint { reason, raw_text } => {
+                return Err(Ros2Error::NoPoint {
+                    reason: reason.clone(),
+                    answer: raw_text.clone(),
+                })
+            }
+        };
         Ok(Answer {
             header,
             prediction,
+            index,
+            ranking,
             candidates,
             rgb: rgbd.rgb,
             intrinsics: rgbd.intrinsics,
@@ -645,24 +662,7 @@ impl Answerer<'_> {
         let p = &a.prediction;
         let text = p.description.clone().unwrap_or_else(|| p.text.clone());
         let gripper = MatchOptions::default().gripper;
-        let Outcome::Chosen { index, ranking, .. } = &p.outcome else {
-            let Outcome::NoPoint { reason, raw_text } = &p.outcome else {
-                return;
-            };
-            let why = format!("the model's answer has no point: {reason} (answer: {raw_text:?})");
-            tracing::warn!("task {task:?}: {why}");
-            out.diagnostic(
-                &topics.diagnostics,
-                self.node,
-                ERROR,
-                &why,
-                vec![KeyValue {
-                    key: "task".into(),
-                    value: task.into(),
-                }],
-            );
-            return;
-        };
+        let (index, ranking) = (&a.index, &a.ranking);
         let chosen = a.candidates[*index];
         let ranked: Vec<CameraFromGrasp> = ranking.iter().map(|c| a.candidates[c.index]).collect();
         publish(

@@ -414,27 +414,12 @@ pub fn restore_zero(
     Ok(out)
 }
 
-/// The newest complete checkpoint under `root` (a `step-*` folder with its state file).
-pub fn latest(root: &Path) -> Option<PathBuf> {
-    let mut best: Option<(u64, PathBuf)> = None;
-    for e in std::fs::read_dir(root).ok()?.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(step) = parse_step_dir_name(&name) else {
-            continue;
-        };
-        if e.path().join(STATE_FILE).is_file() && best.as_ref().is_none_or(|(s, _)| step > *s) {
-            best = Some((step, e.path()));
-        }
-    }
-    best.map(|(_, p)| p)
-}
-
-/// The newest complete checkpoint under `root` whose files match their recorded sha256
-/// (`checksums.json`; older checkpoints without one are taken as they are): a damaged one is
-/// skipped with a warning naming its bad file, and the one before it is tried.
-pub fn latest_verified(root: &Path) -> Option<PathBuf> {
-    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(root)
-        .ok()?
+/// The complete checkpoints under `root` (`step-*` folders with their state file), newest first.
+fn complete_newest_first(root: &Path) -> Vec<(u64, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(root) else {
+        return Vec::new();
+    };
+    let mut steps: Vec<(u64, PathBuf)> = entries
         .flatten()
         .filter_map(|e| {
             let step = parse_step_dir_name(&e.file_name().to_string_lossy())?;
@@ -445,7 +430,22 @@ pub fn latest_verified(root: &Path) -> Option<PathBuf> {
         })
         .collect();
     steps.sort_by_key(|s| std::cmp::Reverse(s.0));
-    for (_, dir) in steps {
+    steps
+}
+
+/// The newest complete checkpoint under `root` (a `step-*` folder with its state file).
+pub fn latest(root: &Path) -> Option<PathBuf> {
+    complete_newest_first(root)
+        .into_iter()
+        .next()
+        .map(|(_, p)| p)
+}
+
+/// The newest complete checkpoint under `root` whose files match their recorded sha256
+/// (`checksums.json`; older checkpoints without one are taken as they are): a damaged one is
+/// skipped with a warning naming its bad file, and the one before it is tried.
+pub fn latest_verified(root: &Path) -> Option<PathBuf> {
+    for (_, dir) in complete_newest_first(root) {
         match graspmolmo_weights::checksums::verify(&dir) {
             Ok(_) => return Some(dir),
             Err(e) => tracing::warn!(
