@@ -110,6 +110,14 @@ impl<To, From> Transform<To, From> {
         Ok(t)
     }
 
+    /// Parses a row-major 4x4 JSON matrix (`[[r00, r01, r02, tx], ..., [0, 0, 0, 1]]`) and checks
+    /// that it is rigid; the error says which of the two failed.
+    pub fn from_json(text: &str) -> std::result::Result<Self, String> {
+        let m: [[f64; 4]; 4] = serde_json::from_str(text)
+            .map_err(|e| format!("expected a 4x4 row-major matrix: {e}"))?;
+        Self::from_matrix(m).map_err(|e| format!("not a rigid transform: {e}"))
+    }
+
     /// From a rotation (columns = the `From` axes in `To`) and a translation.
     pub fn from_parts(r: [[f64; 3]; 3], t: [f64; 3]) -> Self {
         let mut m = [[0.0; 4]; 4];

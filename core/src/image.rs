@@ -18,7 +18,7 @@ impl RgbImage {
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { width, height });
         }
-        if data.len() != width * height * 3 {
+        if width.checked_mul(height).and_then(|n| n.checked_mul(3)) != Some(data.len()) {
             return Err(DataError::RawSize {
                 width,
                 height,

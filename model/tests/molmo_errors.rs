@@ -236,6 +236,45 @@ fn config_without_a_required_field_names_it() {
 }
 
 #[test]
+fn absurd_sizes_in_a_config_are_refused_before_anything_is_built() {
+    // Found by the `model_config` fuzz target (docs/fuzzing.md): 3e13 decoder layers made the
+    // list of expected tensors grow until the memory ran out.
+    let found = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fuzz/regressions/model_config/oom-b4804ba966d0b1");
+    let text = std::fs::read_to_string(&found).unwrap();
+    let err = graspmolmo_model::molmo::Config::from_json(&text).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("num_hidden_layers") && msg.contains("29999999999998"),
+        "{msg}"
+    );
+    // Each bounded size, one at a time, on the tiny model's config.
+    let tiny: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("molmo-tiny").join("config.json")).unwrap(),
+    )
+    .unwrap();
+    for (field, value) in [
+        ("hidden_size", 1u64 << 40),
+        ("vocab_size", 1 << 30),
+        ("max_position_embeddings", 1 << 40),
+        ("intermediate_size", 1 << 30),
+    ] {
+        let mut cfg = tiny.clone();
+        cfg[field] = value.into();
+        let msg = graspmolmo_model::molmo::Config::from_json(&cfg.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(field), "{field}: {msg}");
+    }
+    let mut cfg = tiny.clone();
+    cfg["vision_backbone_override"]["image_default_input_size"] = serde_json::json!([336, 224]);
+    let msg = graspmolmo_model::molmo::Config::from_json(&cfg.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("336x224") && msg.contains("square"), "{msg}");
+}
+
+#[test]
 fn vision_overrides_set_the_crop_size_and_reject_unknown_fields() {
     let fixture_cfg =
         graspmolmo_model::Config::from_file(fixture("molmo-tiny/config.json")).unwrap();

@@ -385,6 +385,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     // Each rank takes the GPU of its local rank (the CPU in a CPU build).
     let device = graspmolmo_model::device_at(launch.local_rank);
     let comm = graspmolmo_train::dist::connect(&launch, &device)?;
+    let comm = watch(comm, &cfg.run.out)?;
     let lead = comm.rank() == 0;
     if lead || launch.world_size > 1 {
         eprintln!(
@@ -464,4 +465,24 @@ fn main() -> ExitCode {
             ExitCode::from(code)
         }
     }
+}
+
+/// A job of several ranks under the watchdog (`GRASPMOLMO_DIST_TIMEOUT`): a frozen or lost rank
+/// ends this process with `EXIT_RANK_LOST`, and the launcher ends the job.
+fn watch(
+    comm: Box<dyn graspmolmo_train::dist::Collective>,
+    run_dir: &std::path::Path,
+) -> anyhow::Result<Box<dyn graspmolmo_train::dist::Collective>> {
+    use graspmolmo_train::dist::watchdog::{self, Watched};
+    if comm.world_size() == 1 {
+        return Ok(comm);
+    }
+    let Some(timeout) = watchdog::timeout_from_env(|k| std::env::var(k).ok())? else {
+        return Ok(comm);
+    };
+    let watched = Watched::new(comm, run_dir, timeout, |lost| {
+        eprintln!("graspmolmo-train: {}", lost.message);
+        std::process::exit(watchdog::EXIT_RANK_LOST);
+    })?;
+    Ok(Box::new(watched))
 }

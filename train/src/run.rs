@@ -403,6 +403,7 @@ impl Run {
             eval_point_accuracy: vec![],
         };
         while self.step() < end {
+            self.par.comm.set_step(self.step());
             let t = Instant::now();
             let batch = self.next_batch()?;
             let tokens: usize = batch.iter().map(|e| e.input_ids.len()).sum();

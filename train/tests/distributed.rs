@@ -3,7 +3,8 @@
 //! unsharded optimizer bit for bit after every step; a SIGKILLed rank ends the job with an error
 //! naming it, and the run resumes on 2 ranks bit for bit and on 1 rank within 1e-6; a 2-rank
 //! checkpoint loads for inference; ZeRO-1 with bf16 weights on the ranks and f32 master shards
-//! equals one process's run of that layout bit for bit, and resumes bit for bit.
+//! equals one process's run of that layout bit for bit, and resumes bit for bit; a frozen
+//! (SIGSTOPped) rank ends the job within the watchdog's timeout with a message naming it.
 #![cfg(feature = "mpi")]
 
 use std::path::{Path, PathBuf};
@@ -242,6 +243,43 @@ fn rank_pids(rank: usize) -> Vec<u32> {
         .collect()
 }
 
+/// Starts a 2-rank job on `cfg` (output piped, `env` set), waits until its `metrics.jsonl` has
+/// `lines` lines, and returns it with the PIDs of its rank 1.
+fn started_job(
+    cfg: &Path,
+    out: &Path,
+    lines: usize,
+    env: &[(&str, &str)],
+) -> (std::process::Child, Vec<u32>) {
+    let job = mpirun(2)
+        .envs(env.iter().copied())
+        .arg("--config")
+        .arg(cfg)
+        .arg("--quiet")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let metrics = out.join("metrics.jsonl");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < lines {
+        assert!(start.elapsed().as_secs() < 300, "the run did not get going");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let victims = rank_pids(1);
+    assert!(!victims.is_empty(), "rank 1 not found");
+    (job, victims)
+}
+
+/// A finished job's stdout and stderr.
+fn output_text(out: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
 #[test]
 fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_or_one_ranks() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -250,22 +288,7 @@ fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_or_one_ranks() {
     let whole = config(d, "whole", 2, 8, 2, true);
     train(2, &whole, &[]);
     let cfg = config(d, "killed", 2, 8, 2, true);
-    let job = mpirun(2)
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--quiet")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let metrics = d.join("killed/metrics.jsonl");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 5 {
-        assert!(start.elapsed().as_secs() < 300, "the run did not get going");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    let victims = rank_pids(1);
-    assert!(!victims.is_empty(), "rank 1 not found");
+    let (job, victims) = started_job(&cfg, &d.join("killed"), 5, &[]);
     for pid in victims {
         let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
     }
@@ -276,11 +299,7 @@ fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_or_one_ranks() {
         "the job hung after losing a rank"
     );
     assert!(!out.status.success());
-    let err = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let err = output_text(&out);
     assert!(
         err.contains("rank 1") || err.contains("[[") && err.contains(",1]"),
         "{err}"
@@ -303,4 +322,59 @@ fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_or_one_ranks() {
         &weights(&d.join("whole"), 8),
     );
     assert!(rel < 1e-6, "1-rank resume differs by {rel:e}");
+}
+
+#[test]
+fn a_frozen_rank_ends_the_job_within_the_timeout_naming_it() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cfg = config(d, "frozen", 2, 400, 1000, false);
+    let timeout_s = 3;
+    let (job, victims) = started_job(
+        &cfg,
+        &d.join("frozen"),
+        3,
+        &[("GRASPMOLMO_DIST_TIMEOUT", &timeout_s.to_string())],
+    );
+    let job_pid = job.id();
+    let signal = |sig: &str, pids: &[u32]| {
+        for pid in pids {
+            let _ = Command::new("kill").args([sig, &pid.to_string()]).status();
+        }
+    };
+    // SIGSTOP: the process stays, its sockets stay open, nothing it does moves on.
+    signal("-STOP", &victims);
+    let frozen_at = std::time::Instant::now();
+    // If the job hung, this test must still end: kill everything after two minutes.
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+    let reaper = {
+        let victims = victims.clone();
+        std::thread::spawn(move || {
+            if done_rx
+                .recv_timeout(std::time::Duration::from_secs(120))
+                .is_err()
+            {
+                for pid in victims.iter().chain([&job_pid]) {
+                    let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+                }
+            }
+        })
+    };
+    let out = job.wait_with_output().unwrap();
+    let took = frozen_at.elapsed();
+    let _ = done_tx.send(());
+    reaper.join().unwrap();
+    signal("-9", &victims);
+    let err = output_text(&out);
+    assert!(
+        took.as_secs() < timeout_s + 30,
+        "the job took {took:?} to end after rank 1 froze (limit {timeout_s} s): {err}"
+    );
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("rank 1 (pid") && err.contains("frozen or gone"),
+        "the message names the frozen rank: {err}"
+    );
+    eprintln!("a frozen rank ended the job in {took:?}");
 }

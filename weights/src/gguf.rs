@@ -59,7 +59,26 @@ impl GgufCheckpoint {
             content.tensor_infos.iter().collect();
         for (name, info) in infos {
             let t = info.ggml_dtype;
-            let elems = info.shape.elem_count();
+            let elems = info
+                .shape
+                .dims()
+                .iter()
+                .try_fold(1usize, |n, &d| n.checked_mul(d))
+                .ok_or_else(|| {
+                    bad(
+                        path,
+                        format!(
+                            "tensor {name} {:?} has more elements than fit in memory",
+                            info.shape.dims()
+                        ),
+                    )
+                })?;
+            if elems == 0 {
+                return Err(bad(
+                    path,
+                    format!("tensor {name} {:?} has no elements", info.shape.dims()),
+                ));
+            }
             if !elems.is_multiple_of(t.block_size()) {
                 return Err(bad(
                     path,
@@ -69,13 +88,17 @@ impl GgufCheckpoint {
                     ),
                 ));
             }
-            let end = content.tensor_data_offset
-                + info.offset
-                + (elems / t.block_size() * t.type_size()) as u64;
-            if end > len {
+            let end = (elems / t.block_size())
+                .checked_mul(t.type_size())
+                .and_then(|bytes| content.tensor_data_offset.checked_add(bytes as u64))
+                .and_then(|end| end.checked_add(info.offset));
+            if end.is_none_or(|end| end > len) {
                 return Err(bad(
                     path,
-                    format!("truncated: tensor {name} needs bytes up to {end}, the file has {len}"),
+                    format!(
+                        "truncated: tensor {name} needs bytes up to {}, the file has {len}",
+                        end.map_or("beyond 2^64".to_string(), |e| e.to_string())
+                    ),
                 ));
             }
         }
@@ -312,6 +335,38 @@ pub fn write_streaming(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tensors_without_elements_or_past_the_file_are_refused_on_open() {
+        // Found by the `gguf` target (docs/fuzzing.md): a tensor of shape [2^57 + 3, 0]; loading
+        // it reached candle's reader with a dangling pointer for no data (an abort).
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fuzz/regressions/gguf/crash-f35aa4a1e368a1");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.gguf");
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&path, &bytes).unwrap();
+        let e = GgufCheckpoint::open(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("model.gguf")
+                && e.contains("tensor model.a.weight")
+                && e.contains("has no elements"),
+            "{e}"
+        );
+        // The same with a second dimension of 2: 2^60 bytes, past the file's end.
+        let mut big = bytes.clone();
+        let at = bytes
+            .windows(14)
+            .position(|w| w == b"model.a.weight")
+            .unwrap()
+            + 14
+            + 4
+            + 8;
+        big[at..at + 8].copy_from_slice(&2u64.to_le_bytes());
+        std::fs::write(&path, &big).unwrap();
+        let e = GgufCheckpoint::open(&path).unwrap_err().to_string();
+        assert!(e.contains("truncated: tensor model.a.weight"), "{e}");
+    }
 
     /// Our streaming writer gives the bytes of candle's writer, which candle reads back.
     #[test]

@@ -49,3 +49,15 @@ impl SampleError {
         }
     }
 }
+
+/// Runs `f`, a call into a third-party reader (the HDF5 and parquet crates) that can panic on
+/// malformed files, turning such a panic into its message so that the caller returns a typed
+/// error naming the file. Only for those readers: a panic in our own code is a bug to fix.
+pub(crate) fn third_party<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+        p.downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "a panic".into())
+    })
+}

@@ -32,6 +32,9 @@ pub(crate) fn bad(path: &Path, reason: impl std::fmt::Display) -> DataError {
     }
 }
 
+/// The most rows decoded in one batch of a row group.
+const MAX_BATCH_ROWS: usize = 1 << 16;
+
 impl ParquetFiles {
     /// `dir/data/*.parquet` (the Hugging Face layout), else `dir/*.parquet`; sorted by name.
     /// `split` keeps the files whose name starts with `<split>-` (or `<split>.`).
@@ -64,14 +67,18 @@ impl ParquetFiles {
             ));
         }
         let mut groups = Vec::new();
-        let mut rows = 0;
+        let mut rows: usize = 0;
         for (fi, f) in files.iter().enumerate() {
             let file = File::open(f).map_err(|e| bad(f, e))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(f, e))?;
+            let b = super::third_party(|| ParquetRecordBatchReaderBuilder::try_new(file))
+                .map_err(|p| bad(f, format!("malformed footer ({p})")))?
+                .map_err(|e| bad(f, e))?;
             for (gi, g) in b.metadata().row_groups().iter().enumerate() {
-                let n = g.num_rows().max(0) as usize;
+                let n = usize::try_from(g.num_rows().max(0)).unwrap_or(usize::MAX);
                 groups.push((fi, gi, n, rows));
-                rows += n;
+                rows = rows.checked_add(n).ok_or_else(|| {
+                    bad(f, format!("row group {gi}: {n} rows overflow the count"))
+                })?;
             }
         }
         Ok(Self {
@@ -99,6 +106,21 @@ impl ParquetFiles {
     /// The named columns of one row group, as one batch. Missing columns are an error naming
     /// the file, unless listed in `optional`.
     pub fn read_group(&self, g: usize, columns: &[&str], optional: &[&str]) -> Result<RecordBatch> {
+        let path = &self.files[self.groups[g].0];
+        super::third_party(|| self.read_group_unguarded(g, columns, optional)).unwrap_or_else(|p| {
+            Err(bad(
+                path,
+                format!("the parquet reader failed on malformed data in row group {g} ({p})"),
+            ))
+        })
+    }
+
+    fn read_group_unguarded(
+        &self,
+        g: usize,
+        columns: &[&str],
+        optional: &[&str],
+    ) -> Result<RecordBatch> {
         let (fi, gi, n, _) = self.groups[g];
         let path = &self.files[fi];
         let file = File::open(path).map_err(|e| bad(path, e))?;
@@ -129,12 +151,20 @@ impl ParquetFiles {
         let reader = b
             .with_projection(mask)
             .with_row_groups(vec![gi])
-            .with_batch_size(n.max(1))
+            // The footer's row count sizes the batch only up to a bound: it is the file's word.
+            .with_batch_size(n.clamp(1, MAX_BATCH_ROWS))
             .build()
             .map_err(|e| bad(path, e))?;
         let mut batches = Vec::new();
         for batch in reader {
             batches.push(batch.map_err(|e| bad(path, e))?);
+        }
+        let read: usize = batches.iter().map(|b| b.num_rows()).sum();
+        if read != n {
+            return Err(bad(
+                path,
+                format!("row group {gi}: the footer says {n} rows, the data holds {read}"),
+            ));
         }
         match batches.len() {
             0 => Ok(RecordBatch::new_empty(Arc::new(
@@ -357,5 +387,47 @@ impl QaSet {
             answer,
             image,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::datasets::pixmo::{PixmoKind, PixmoSet};
+
+    #[test]
+    fn footers_the_parquet_reader_panics_on_are_errors_naming_the_file() {
+        // Found by the `parquet` target (docs/fuzzing.md): footers whose thrift the parquet
+        // crate unwraps, or whose sizes overflow its allocations (panics inside it that reached
+        // the caller before the guard).
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions/parquet");
+        let mut found: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        found.sort();
+        assert!(found.len() >= 2, "{found:?}");
+        for case in found {
+            let bytes = std::fs::read(&case).unwrap();
+            let dir = tempfile::tempdir().unwrap();
+            std::fs::create_dir_all(dir.path().join("data")).unwrap();
+            let file = dir.path().join("data/train-00000-of-00001.parquet");
+            // The first byte chose the reader (a PixMo kind, or 6: question/answer rows).
+            std::fs::write(&file, &bytes[1..]).unwrap();
+            let kind = PixmoKind::parse(PixmoKind::NAMES[bytes[0] as usize % 7 % 6]).unwrap();
+            let e = PixmoSet::open(kind, dir.path(), Some("train")).unwrap_err();
+            let msg = e.to_string();
+            assert!(
+                msg.contains("train-00000-of-00001.parquet"),
+                "{}: {msg}",
+                case.display()
+            );
+            assert!(
+                msg.contains("malformed footer"),
+                "{}: {msg}",
+                case.display()
+            );
+        }
     }
 }

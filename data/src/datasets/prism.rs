@@ -268,10 +268,10 @@ fn guarded<T>(
     label: &str,
     f: impl FnOnce() -> std::result::Result<T, SampleError>,
 ) -> std::result::Result<T, SampleError> {
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|_| {
+    super::third_party(f).unwrap_or_else(|panic| {
         Err(SampleError::CorruptHdf5 {
             path: label.to_string(),
-            reason: "the HDF5 reader failed on malformed data".into(),
+            reason: format!("the HDF5 reader failed on malformed data ({panic})"),
         })
     })
 }
@@ -346,9 +346,28 @@ impl PrismScene {
     }
 
     fn f64s(&self, path: &str, want: &[Option<u64>]) -> std::result::Result<Vec<f64>, SampleError> {
-        let (d, _) = self.shaped(path, want)?;
-        d.read_f64()
-            .map_err(|e| self.corrupt(format!("{path}: {e}")))
+        let (d, shape) = self.shaped(path, want)?;
+        let v = d
+            .read_f64()
+            .map_err(|e| self.corrupt(format!("{path}: {e}")))?;
+        self.whole(path, &shape, v)
+    }
+
+    /// `values` if there are as many as `shape` holds, else an error naming the dataset.
+    fn whole<T>(
+        &self,
+        path: &str,
+        shape: &[u64],
+        values: Vec<T>,
+    ) -> std::result::Result<Vec<T>, SampleError> {
+        let n = shape.iter().try_fold(1u64, |n, &d| n.checked_mul(d));
+        if n != Some(values.len() as u64) {
+            return Err(self.corrupt(format!(
+                "{path}: {} values for shape {shape:?}",
+                values.len()
+            )));
+        }
+        Ok(values)
     }
 
     /// One view with its obs; errors name the dataset at fault.
@@ -378,10 +397,12 @@ impl PrismScene {
             path: self.label.clone(),
             reason: format!("{}: {e}", p("rgb")),
         })?;
-        let (xyz_d, _) = self.shaped(&p("xyz"), &[Some(h as u64), Some(w as u64), Some(3)])?;
+        let (xyz_d, xyz_shape) =
+            self.shaped(&p("xyz"), &[Some(h as u64), Some(w as u64), Some(3)])?;
         let flat = xyz_d
             .read_f32()
             .map_err(|e| self.corrupt(format!("{}: {e}", p("xyz"))))?;
+        let flat = self.whole(&p("xyz"), &xyz_shape, flat)?;
         let xyz: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let k = self.f64s(&p("cam_params"), &[Some(3), Some(3)])?;
         let intrinsics =
@@ -604,6 +625,34 @@ pub fn training_target(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn datasets_with_fewer_values_than_their_shape_are_errors_naming_them() {
+        // Found by the `prism_hdf5` target (docs/fuzzing.md): a 4x4 `view_pose` whose data
+        // reads back empty, which our code indexed (a panic behind the HDF5 guard).
+        let bytes = std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../fuzz/regressions/prism_hdf5/crash-1c83263d92d4a6"),
+        )
+        .unwrap();
+        let scene = PrismScene::from_bytes(bytes, "scene.hdf5".into()).unwrap();
+        let ids = scene.view_ids().unwrap();
+        let errors: Vec<String> = ids
+            .iter()
+            .filter_map(|id| scene.view(id).err())
+            .map(|e| e.to_string())
+            .collect();
+        assert!(
+            errors.iter().any(|e| e.contains("values for shape")),
+            "{errors:?}"
+        );
+        assert!(
+            errors
+                .iter()
+                .all(|e| !e.contains("failed on malformed data")),
+            "a panic was caught instead of a check: {errors:?}"
+        );
+    }
 
     #[test]
     fn each_target_asks_and_answers_its_own_form() {

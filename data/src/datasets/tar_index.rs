@@ -206,6 +206,11 @@ impl TarIndex {
         self.members.get(name)
     }
 
+    /// Every member, in no particular order.
+    pub fn members(&self) -> impl Iterator<Item = (&str, &TarMember)> {
+        self.members.iter().map(|(n, m)| (n.as_str(), m))
+    }
+
     pub fn len(&self) -> usize {
         self.members.len()
     }
@@ -217,6 +222,19 @@ impl TarIndex {
     /// The content of a member (one seek and one read).
     pub fn read(&self, m: &TarMember) -> std::io::Result<Vec<u8>> {
         let mut f = std::fs::File::open(self.root.join(&m.tar))?;
+        // The size comes from a tar header (or the cached index): check it against the file
+        // before allocating for it, so a corrupt header is an error, not a huge allocation.
+        let len = f.metadata()?.len();
+        let available = len.saturating_sub(m.offset);
+        if m.size > available {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::UnexpectedEof,
+                format!(
+                    "the tar ends {available} bytes into a {}-byte member",
+                    m.size
+                ),
+            ));
+        }
         f.seek(SeekFrom::Start(m.offset))?;
         let mut buf = Vec::with_capacity(m.size as usize);
         f.take(m.size).read_to_end(&mut buf)?;
@@ -231,5 +249,32 @@ impl TarIndex {
             ));
         }
         Ok(buf)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_member_larger_than_its_tar_is_an_error_before_any_allocation() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        std::fs::create_dir_all(root.join("shards")).unwrap();
+        let mut b = tar::Builder::new(Vec::new());
+        let mut h = tar::Header::new_ustar();
+        h.set_size(5);
+        h.set_cksum();
+        b.append_data(&mut h, "a.txt", &b"hello"[..]).unwrap();
+        std::fs::write(root.join("shards/s.tar"), b.into_inner().unwrap()).unwrap();
+        let index = TarIndex::open(root, &["shards"]).unwrap();
+        let m = index.get("a.txt").unwrap().clone();
+        assert_eq!(index.read(&m).unwrap(), b"hello");
+        assert_eq!(index.members().count(), 1);
+        // A header (or a stale cached index) claiming 1 TiB: refused by the file's length.
+        let huge = TarMember { size: 1 << 40, ..m };
+        let e = index.read(&huge).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::UnexpectedEof);
+        assert!(e.to_string().contains("1099511627776-byte member"), "{e}");
     }
 }

@@ -86,9 +86,7 @@ pub fn read_camera_pose(path: &Path) -> anyhow::Result<WorldFromCamera> {
         why: format!("{}: {why}", path.display()),
     };
     let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let m: [[f64; 4]; 4] = serde_json::from_str(&text)
-        .map_err(|e| bad(format!("expected a 4x4 row-major matrix: {e}")))?;
-    Ok(WorldFromCamera::from_matrix(m).map_err(|e| bad(format!("not a rigid transform: {e}")))?)
+    Ok(WorldFromCamera::from_json(&text).map_err(bad)?)
 }
 
 /// A mask image (non-zero = object) of the depth image's size, per point of a depth cloud.

@@ -204,6 +204,48 @@ impl Config {
     fn check(&self) -> Result<()> {
         let unsupported =
             |field, value: String, why| Err(ModelError::Unsupported { field, value, why });
+        // Sizes a file may claim, bounded first: every later product of them fits a usize, and
+        // a hostile config.json cannot make the tensor list (or a loop over layers) unbounded.
+        // The limits are far above any Molmo (7B-D: 28 layers, width 3584, 152,064 tokens).
+        let v = &self.vision;
+        let bounded: [(&'static str, usize, usize); 15] = [
+            ("hidden_size", self.hidden_size, 1 << 16),
+            ("num_attention_heads", self.num_attention_heads, 1 << 10),
+            ("num_key_value_heads", self.num_key_value_heads, 1 << 10),
+            ("num_hidden_layers", self.num_hidden_layers, 1 << 10),
+            ("intermediate_size", self.intermediate_size, 1 << 20),
+            ("vocab_size", self.vocab_size, 1 << 24),
+            ("embedding_size", self.embedding_size, 1 << 24),
+            ("additional_vocab_size", self.additional_vocab_size, 1 << 20),
+            (
+                "max_position_embeddings",
+                self.max_position_embeddings,
+                1 << 24,
+            ),
+            ("image_emb_dim", v.image_emb_dim, 1 << 16),
+            ("image_num_heads", v.image_num_heads, 1 << 10),
+            ("image_num_layers", v.image_num_layers, 1 << 10),
+            ("image_head_dim", v.image_head_dim, 1 << 12),
+            ("image_mlp_dim", v.image_mlp_dim, 1 << 20),
+            ("image_num_pos", v.image_num_pos, 1 << 20),
+        ];
+        for (field, value, limit) in bounded {
+            if value > limit {
+                return unsupported(
+                    field,
+                    value.to_string(),
+                    "beyond the sizes this implementation accepts (see Config::check)",
+                );
+            }
+        }
+        let [h, w] = v.image_default_input_size;
+        if h > 1 << 14 || h != w {
+            return unsupported(
+                "vision_backbone_override",
+                format!("image_default_input_size {h}x{w}"),
+                "the crop is square, at most 16384 pixels wide",
+            );
+        }
         if let Some(t) = &self.layer_norm_type {
             if t != "rms" {
                 return unsupported("layer_norm_type", t.clone(), "Molmo-7B-D uses RMSNorm");

@@ -2,6 +2,7 @@
 //! and the collectives the data-parallel step needs behind one small interface, with existing
 //! engines underneath: MPI over Debian's Open MPI for CPU runs (feature `mpi`), NCCL on the GPU
 //! (feature `nccl`, its unique id shared over MPI or TCP). No collective algorithm is written here.
+//! A job of several ranks ends within a bounded time when one freezes ([`watchdog`]).
 
 #[cfg(feature = "mpi")]
 mod mpi_comm;
@@ -9,6 +10,7 @@ mod mpi_comm;
 mod nccl_comm;
 pub mod parallel;
 pub mod rendezvous;
+pub mod watchdog;
 
 use serde::Serialize;
 
@@ -31,6 +33,8 @@ pub trait Collective {
     fn barrier(&self) -> Result<()>;
     /// What carries the collectives (`single`, `mpi`, `nccl`).
     fn backend(&self) -> &'static str;
+    /// The optimizer step this rank is on, for the heartbeat of [`watchdog::Watched`].
+    fn set_step(&self, _step: u64) {}
 }
 
 /// One process: every collective is the identity.
