@@ -75,6 +75,30 @@ impl Collective for SingleProcess {
     }
 }
 
+/// Seconds from the environment variable `var` (`get` is `std::env::var` outside tests):
+/// `None` when unset; a finite number above zero, or zero too where `zero_means` says what zero
+/// does (it is named in the error).
+pub(crate) fn seconds_var(
+    get: impl Fn(&str) -> Option<String>,
+    var: &str,
+    zero_means: Option<&str>,
+) -> Result<Option<f64>> {
+    let Some(t) = get(var) else {
+        return Ok(None);
+    };
+    t.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|s| s.is_finite() && (*s > 0.0 || (zero_means.is_some() && *s == 0.0)))
+        .map(Some)
+        .ok_or_else(|| {
+            TrainError::Distributed(match zero_means {
+                None => format!("{var}={t:?} is not a positive number of seconds"),
+                Some(zero) => format!("{var}={t:?} is not a number of seconds (0 {zero})"),
+            })
+        })
+}
+
 /// `big == small * world`, or an error naming the collective.
 fn check_len(what: &str, big: usize, small: usize, world: usize) -> Result<()> {
     if big != small * world {

@@ -53,20 +53,10 @@ impl Rendezvous {
                 None => DEFAULT_PORT,
             },
         };
-        let timeout = match get("GRASPMOLMO_NCCL_TIMEOUT") {
-            Some(t) => Duration::from_secs_f64(
-                t.trim()
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|s| s.is_finite() && *s > 0.0)
-                    .ok_or_else(|| {
-                        TrainError::Distributed(format!(
-                            "GRASPMOLMO_NCCL_TIMEOUT={t:?} is not a positive number of seconds"
-                        ))
-                    })?,
-            ),
-            None => Duration::from_secs(DEFAULT_TIMEOUT_S),
-        };
+        let timeout = super::seconds_var(&get, "GRASPMOLMO_NCCL_TIMEOUT", None)?.map_or(
+            Duration::from_secs(DEFAULT_TIMEOUT_S),
+            Duration::from_secs_f64,
+        );
         Ok(Self {
             host,
             port,

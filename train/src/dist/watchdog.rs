@@ -32,19 +32,12 @@ pub const HEARTBEAT_DIR: &str = ".ranks";
 /// The timeout `GRASPMOLMO_DIST_TIMEOUT` gives (`get` is `std::env::var` outside tests):
 /// `None` when it is `0` (off).
 pub fn timeout_from_env(get: impl Fn(&str) -> Option<String>) -> Result<Option<Duration>> {
-    let Some(t) = get("GRASPMOLMO_DIST_TIMEOUT") else {
-        return Ok(Some(Duration::from_secs_f64(DEFAULT_TIMEOUT_S)));
-    };
-    let s = t
-        .trim()
-        .parse::<f64>()
-        .ok()
-        .filter(|s| s.is_finite() && *s >= 0.0)
-        .ok_or_else(|| {
-            TrainError::Distributed(format!(
-                "GRASPMOLMO_DIST_TIMEOUT={t:?} is not a number of seconds (0 turns the watchdog off)"
-            ))
-        })?;
+    let s = super::seconds_var(
+        get,
+        "GRASPMOLMO_DIST_TIMEOUT",
+        Some("turns the watchdog off"),
+    )?
+    .unwrap_or(DEFAULT_TIMEOUT_S);
     Ok((s > 0.0).then(|| Duration::from_secs_f64(s)))
 }
 
