@@ -65,6 +65,8 @@ apt_needed() {
     have_libclang || missing+=(libclang-dev)
     have_dnnl || missing+=(libdnnl-dev)
     have_lavapipe || missing+=(mesa-vulkan-drivers libvulkan1)
+    # The arm's network faults (fr3_sim::faults_on_the_arms_network...): loss rules.
+    command -v nft >/dev/null 2>&1 || missing+=(nftables)
     python3 -m venv --help >/dev/null 2>&1 && python3 -c 'import ensurepip' 2>/dev/null \
         || missing+=(python3-venv)
     python3 -m pip --version >/dev/null 2>&1 || missing+=(python3-pip)

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
+use graspmolmo_tests::arm_network::ArmNetwork;
 use graspmolmo_tests::franka_sim::{FrankaSim, SimOptions};
 use graspmolmo_tests::{
     fixture, proposer_checkpoint, read_mcap, sample_scene as scene, sample_scene_frame_args,
@@ -18,14 +19,13 @@ use serde_json::Value;
 
 use crate::bin;
 
-const FR3: [&str; 6] = [
-    "--robot",
-    "fr3",
-    "--host",
-    "127.0.0.1",
-    "--realtime",
-    "ignore",
-];
+/// The server's address where it runs on this machine's loopback.
+const LOCAL: &str = "127.0.0.1";
+
+/// The arguments that select the FR3 at `host`.
+fn fr3(host: &str) -> [&str; 6] {
+    ["--robot", "fr3", "--host", host, "--realtime", "ignore"]
+}
 
 /// The hand-eye calibration of the sample scene.
 fn calibration() -> PathBuf {
@@ -43,12 +43,25 @@ fn text(o: &Output) -> String {
 
 /// `graspmolmo robot <args> --robot fr3 ...`.
 fn robot(args: &[&str]) -> Output {
-    bin().arg("robot").args(args).args(FR3).output().unwrap()
+    robot_at(LOCAL, args)
+}
+
+fn robot_at(host: &str, args: &[&str]) -> Output {
+    bin()
+        .arg("robot")
+        .args(args)
+        .args(fr3(host))
+        .output()
+        .unwrap()
 }
 
 /// The arm's measured state (`robot state --json`).
 fn state() -> Value {
-    let o = robot(&["state", "--json"]);
+    state_at(LOCAL)
+}
+
+fn state_at(host: &str) -> Value {
+    let o = robot_at(host, &["state", "--json"]);
     assert!(o.status.success(), "robot state: {}", text(&o));
     serde_json::from_slice(&o.stdout).unwrap()
 }
@@ -70,11 +83,15 @@ fn max_diff(a: &[f64], b: &[f64]) -> f64 {
 
 /// Where every test starts: reflexes cleared, the arm at the ready pose.
 fn prepare() {
-    let o = robot(&["recover"]);
+    prepare_at(LOCAL)
+}
+
+fn prepare_at(host: &str) {
+    let o = robot_at(host, &["recover"]);
     assert!(o.status.success(), "robot recover: {}", text(&o));
-    let o = robot(&["home", "--yes", "--json"]);
+    let o = robot_at(host, &["home", "--yes", "--json"]);
     assert!(o.status.success(), "robot home: {}", text(&o));
-    let s = state();
+    let s = state_at(host);
     assert_eq!(s["errors"], serde_json::json!([]), "{s}");
     assert!(
         max_diff(&joints(&s["q"]), &graspmolmo_robot::fr3::READY) < 0.01,
@@ -110,13 +127,17 @@ fn prediction() -> Option<&'static Path> {
 
 /// `graspmolmo execute --robot fr3 ... --yes --json` on `pred`.
 fn execute(pred: &Path, log: Option<&Path>, env: &[(&str, &str)]) -> Command {
+    execute_at(LOCAL, pred, log, env)
+}
+
+fn execute_at(host: &str, pred: &Path, log: Option<&Path>, env: &[(&str, &str)]) -> Command {
     let mut c = bin();
     c.arg("execute")
         .arg("--prediction")
         .arg(pred)
         .arg("--calibration")
         .arg(calibration())
-        .args(FR3)
+        .args(fr3(host))
         .args(["--yes", "--json"])
         .args(sample_scene_frame_args());
     if let Some(l) = log {
@@ -444,4 +465,131 @@ fn twenty_executes_in_a_row_all_succeed() {
         runs - failures.len()
     );
     assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// The child's output, or `None` (and the child killed) when it runs longer than `limit`.
+fn wait_or_kill(child: std::process::Child, limit: std::time::Duration) -> Option<Output> {
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(o) => Some(o.unwrap()),
+        Err(_) => {
+            // Where it hangs, for the failure message (where gdb is installed).
+            if let Ok(bt) = Command::new("gdb")
+                .args([
+                    "-p",
+                    &pid.to_string(),
+                    "-batch",
+                    "-ex",
+                    "thread apply all bt 12",
+                ])
+                .output()
+            {
+                eprintln!("{}", String::from_utf8_lossy(&bt.stdout));
+            }
+            let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+            None
+        }
+    }
+}
+
+/// A fault put on the arm's link: what it does, and what the executor's error must say.
+struct LinkFault {
+    name: &'static str,
+    inject: fn(&ArmNetwork) -> Result<(), String>,
+    expect: &'static [&'static str],
+}
+
+#[test]
+fn faults_on_the_arms_network_mid_motion_stop_the_executor_and_the_arm_recovers_once_lifted() {
+    let Some(pred) = prediction() else { return };
+    let net = match ArmNetwork::new() {
+        Ok(n) => n,
+        Err(e) => {
+            eprintln!("SKIPPED: no network namespace for the arm: {e}");
+            return;
+        }
+    };
+    let Some(sim) = FrankaSim::start(&SimOptions {
+        netns: Some(net.name.clone()),
+        address: net.arm(),
+        ..SimOptions::default()
+    }) else {
+        return;
+    };
+    let host = net.arm();
+    prepare_at(&host);
+    let faults = [
+        LinkFault {
+            name: "cut",
+            inject: ArmNetwork::cut,
+            expect: &["no connection to the robot"],
+        },
+        LinkFault {
+            name: "loss",
+            inject: |n| n.loss(40),
+            expect: &[
+                "communication_constraints_violation",
+                "control_command_success_rate",
+            ],
+        },
+        LinkFault {
+            name: "congestion",
+            inject: |n| n.congest(2000, 50),
+            expect: &[
+                "communication_constraints_violation",
+                "control_command_success_rate",
+            ],
+        },
+    ];
+    for fault in &faults {
+        let earlier = sim.log_count("Motion started");
+        let log = sim.dir().join(format!("{}.mcap", fault.name));
+        let child = execute_at(&host, pred, Some(&log), &[])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        assert!(
+            sim.wait_for_log_count(
+                "Motion started",
+                earlier + 1,
+                std::time::Duration::from_secs(60)
+            ),
+            "{}: no motion started:\n{}",
+            fault.name,
+            sim.log_text()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        (fault.inject)(&net).unwrap();
+        let t = std::time::Instant::now();
+        let o = wait_or_kill(child, std::time::Duration::from_secs(90))
+            .unwrap_or_else(|| panic!("{}: the executor did not stop within 90 s", fault.name));
+        let took = t.elapsed();
+        eprintln!(
+            "{}: the executor stopped {took:?} after the fault",
+            fault.name
+        );
+        assert_eq!(o.status.code(), Some(5), "{}: {}", fault.name, text(&o));
+        let r = report(&o);
+        assert_eq!(r["status"], "fault", "{}: {r}", fault.name);
+        let error = r["error"].as_str().unwrap();
+        eprintln!("{}: {error}", fault.name);
+        let Some(named) = fault.expect.iter().find(|e| error.contains(*e)) else {
+            panic!("{}: the error does not name the fault: {error}", fault.name);
+        };
+        // The log is complete (it reads back) and ends with the fault.
+        assert_fault_logged(&log, named);
+        let motions = sim.log_count("Motion started");
+        net.heal().unwrap();
+        // No motion after the fault until the arm is recovered and homed on purpose.
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        assert_eq!(sim.log_count("Motion started"), motions, "{}", fault.name);
+        prepare_at(&host);
+        let o = execute_at(&host, pred, None, &[]).output().unwrap();
+        assert_executed(&o, true);
+    }
 }

@@ -93,15 +93,20 @@ impl Serve {
 
     /// Waits until `sample` reaches `value`.
     fn wait_metric(&self, sample: &str, value: f64) {
+        self.wait_metric_until(sample, &format!("= {value}"), |v| v == value);
+    }
+
+    /// Waits until `sample`'s value passes `ok` (`what` says how, for the failure message).
+    fn wait_metric_until(&self, sample: &str, what: &str, ok: impl Fn(f64) -> bool) {
         let t = Instant::now();
         loop {
             let text = self.metrics();
-            if metric_in(&text, sample) == value {
+            if ok(metric_in(&text, sample)) {
                 return;
             }
             assert!(
                 t.elapsed() < Duration::from_secs(60),
-                "{sample} never became {value}:\n{text}"
+                "{sample} never became {what}:\n{text}"
             );
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -703,4 +708,139 @@ fn propose_answers_what_propose_json_prints() {
             cli["grasps"][index]["pose"]
         );
     }
+}
+
+/// The status code of the first line a raw connection reads back (0: closed without an answer).
+fn status_of(stream: &mut TcpStream) -> u16 {
+    use std::io::Read;
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let mut buf = Vec::new();
+    let mut byte = [0u8; 1];
+    while !buf.ends_with(b"\r\n") {
+        match stream.read(&mut byte) {
+            Ok(1) => buf.push(byte[0]),
+            _ => break,
+        }
+    }
+    String::from_utf8_lossy(&buf)
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+/// Whether the server closed `stream` within `within` (reads end, or the connection resets).
+fn closed_within(stream: &mut TcpStream, within: Duration) -> bool {
+    use std::io::Read;
+    stream.set_read_timeout(Some(within)).unwrap();
+    let mut buf = [0u8; 512];
+    loop {
+        match stream.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => continue,
+            Err(e) => {
+                return !matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                )
+            }
+        }
+    }
+}
+
+#[test]
+fn slow_idle_oversized_and_nested_clients_are_cut_off_while_healthz_answers() {
+    let s = Serve::start(&[
+        "--no-proposer",
+        "--max-connections",
+        "6",
+        "--header-timeout",
+        "1s",
+        "--request-timeout",
+        "3s",
+    ]);
+    let c = s.client(None);
+    // A head over 64 KiB: 431 (the server may close before the client has written it all).
+    let mut big = TcpStream::connect(&s.addr).unwrap();
+    let _ = write!(
+        big,
+        "GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: {}\r\n\r\n",
+        "a".repeat(65 << 10)
+    );
+    assert_eq!(status_of(&mut big), 431);
+    drop(big);
+    // JSON nested 100,000 deep: 400, and the server is still there.
+    let (status, _, v) = post_raw(&s.addr, "/v1/predict", "[".repeat(100_000).as_bytes(), &[]);
+    assert_eq!(status, 400, "{v}");
+    // A head trickled a line at a time is cut off after --header-timeout, however it trickles;
+    // meanwhile /healthz answers.
+    let t = Instant::now();
+    let mut slow = TcpStream::connect(&s.addr).unwrap();
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .unwrap();
+    let trickle = {
+        let mut w = slow.try_clone().unwrap();
+        std::thread::spawn(move || {
+            for i in 0..40 {
+                if write!(w, "X-{i}: y\r\n").is_err() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        })
+    };
+    assert!(c.ready().unwrap());
+    assert!(closed_within(&mut slow, Duration::from_secs(20)));
+    let took = t.elapsed();
+    assert!(
+        took >= Duration::from_millis(900) && took < Duration::from_secs(6),
+        "the trickled head was cut off after {took:?} (--header-timeout 1s)"
+    );
+    trickle.join().unwrap();
+    s.wait_metric_until(
+        r#"graspmolmo_connections_closed_total{reason="header_timeout"}"#,
+        ">= 1",
+        |v| v >= 1.0,
+    );
+    // Twenty idle connections against a limit of six: each newcomer takes the place of the one
+    // idle the longest, so /healthz still answers.
+    let idle: Vec<TcpStream> = (0..20)
+        .map(|_| TcpStream::connect(&s.addr).unwrap())
+        .collect();
+    for _ in 0..3 {
+        assert!(c.ready().unwrap());
+    }
+    // Those that came while every other place was already being vacated got a 503.
+    let evicted = s.metric(r#"graspmolmo_connections_closed_total{reason="evicted"}"#);
+    let refused = s.metric(r#"graspmolmo_connections_closed_total{reason="refused"}"#);
+    assert!(
+        evicted >= 1.0 && evicted + refused >= 14.0,
+        "{evicted} evicted, {refused} refused"
+    );
+    drop(idle);
+    // Until only the metrics request's own connection is open (the client's kept-alive one
+    // closes after --header-timeout).
+    s.wait_metric("graspmolmo_connections", 1.0);
+    // Six connections each with a request in flight (a body that never comes): none is idle, so
+    // a seventh is refused with 503; the six get 408 at --request-timeout, then there is room.
+    let plan = "POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n{";
+    let mut stuck: Vec<TcpStream> = (0..6)
+        .map(|_| {
+            let mut t = TcpStream::connect(&s.addr).unwrap();
+            t.write_all(plan.as_bytes()).unwrap();
+            t
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(500));
+    let mut seventh = TcpStream::connect(&s.addr).unwrap();
+    write!(seventh, "GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    assert_eq!(status_of(&mut seventh), 503);
+    for t in &mut stuck {
+        assert_eq!(status_of(t), 408);
+    }
+    drop(stuck);
+    assert!(c.ready().unwrap());
+    assert!(s.metric(r#"graspmolmo_connections_closed_total{reason="refused"}"#) > refused);
 }

@@ -4,9 +4,14 @@
 //! the robot's joint impedance controller; the first command is the measured `q_d`, and a
 //! trajectory that does not start there is refused before anything moves. Collision behaviour
 //! and impedances come from a [`SafetyProfile`]. Reflexes and communication faults become typed
-//! errors carrying the robot's own error flags; nothing here retries a motion.
+//! errors carrying the robot's own error flags; nothing here retries a motion. The hand's
+//! commands wait for its answer at most [`HAND_STOP_TIMEOUT`] / [`HAND_COMMAND_TIMEOUT`]: over a
+//! cut link a TCP answer never comes (the kernel retransmits for ~15 minutes), and an executor
+//! that stops a faulted motion must not hang in the hand's stop.
 
 use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
 
 use franka::{ControllerMode, FrankaError, JointPositions, RealtimeConfig};
 use serde::{Deserialize, Serialize};
@@ -19,6 +24,15 @@ use crate::{Result, RobotError};
 
 /// The robot's protected ports: the arm on 1337 (TCP + UDP), the hand on 1338.
 pub const ARM_PORT: u16 = 1337;
+
+/// The hand's port.
+pub const HAND_PORT: u16 = 1338;
+
+/// Longest wait for the hand to acknowledge a stop.
+pub const HAND_STOP_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Longest wait for the hand to finish a move, grasp or homing (homing takes a few seconds).
+pub const HAND_COMMAND_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// The Franka Hand's stroke (m).
 pub const MAX_WIDTH: f64 = 0.08;
@@ -141,7 +155,9 @@ pub enum Realtime {
 /// A connected FR3 with its hand.
 pub struct Fr3Robot {
     robot: franka::Robot,
-    gripper: Option<franka::Gripper>,
+    gripper: Option<Arc<franka::Gripper>>,
+    /// Why the hand is no longer used (it stopped answering); `None` while it answers.
+    hand_lost: Option<String>,
     pub host: String,
     pub profile: SafetyProfile,
     start: Option<f64>,
@@ -265,6 +281,7 @@ impl Fr3Robot {
         let gripper = if gripper {
             Some(
                 franka::Gripper::new(host)
+                    .map(Arc::new)
                     .map_err(|e| franka_err(&format!("connecting to the hand at {host}"), e))?,
             )
         } else {
@@ -273,6 +290,7 @@ impl Fr3Robot {
         Ok(Self {
             robot,
             gripper,
+            hand_lost: None,
             host: host.to_string(),
             profile,
             start: None,
@@ -301,11 +319,48 @@ impl Fr3Robot {
         }
     }
 
-    fn hand(&self) -> Result<&franka::Gripper> {
-        self.gripper.as_ref().ok_or_else(|| RobotError::Input {
+    fn hand(&self) -> Result<Arc<franka::Gripper>> {
+        if let Some(lost) = &self.hand_lost {
+            return Err(RobotError::Communication(lost.clone()));
+        }
+        self.gripper.clone().ok_or_else(|| RobotError::Input {
             what: "gripper",
             why: "connected without the hand".into(),
         })
+    }
+
+    /// Runs one of the hand's blocking commands on a thread of its own and waits at most
+    /// `timeout` for it. Past that the hand counts as lost: the error names it, and every later
+    /// command of this connection fails at once instead of blocking too.
+    fn hand_call<T: Send + 'static>(
+        &mut self,
+        what: &str,
+        timeout: Duration,
+        f: impl FnOnce(&franka::Gripper) -> std::result::Result<T, FrankaError> + Send + 'static,
+    ) -> Result<T> {
+        let hand = self.hand()?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::Builder::new()
+            .name("fr3-hand".into())
+            .spawn(move || {
+                let _ = tx.send(f(&hand));
+            })
+            .map_err(|e| {
+                RobotError::Communication(format!("{what}: cannot start a thread: {e}"))
+            })?;
+        match rx.recv_timeout(timeout) {
+            Ok(r) => r.map_err(|e| franka_err(what, e)),
+            Err(_) => {
+                let lost = format!(
+                    "{what}: the hand at {}:{HAND_PORT} did not answer within {:.0} s (the link is down or the hand stopped answering)",
+                    self.host,
+                    timeout.as_secs_f64()
+                );
+                self.hand_lost = Some(lost.clone());
+                self.gripper = None;
+                Err(RobotError::Communication(lost))
+            }
+        }
     }
 
     /// The hand's width (m), or NaN without one.
@@ -441,7 +496,6 @@ impl Robot for Fr3Robot {
 
     fn gripper(&mut self, command: &GripperCommand) -> Result<bool> {
         let p = self.profile.clone();
-        let hand = self.hand()?;
         match *command {
             GripperCommand::Move { width, speed } => {
                 if !(0.0..=MAX_WIDTH).contains(&width) {
@@ -450,8 +504,10 @@ impl Robot for Fr3Robot {
                         why: format!("{width} m is outside [0, {MAX_WIDTH}]"),
                     });
                 }
-                hand.move_gripper(width, speed.min(p.gripper_speed))
-                    .map_err(|e| franka_err("moving the fingers", e))
+                let speed = speed.min(p.gripper_speed);
+                self.hand_call("moving the fingers", HAND_COMMAND_TIMEOUT, move |h| {
+                    h.move_gripper(width, speed)
+                })
             }
             GripperCommand::Grasp {
                 width,
@@ -465,29 +521,23 @@ impl Robot for Fr3Robot {
                 } else {
                     (width, p.grasp_epsilon_inner, p.grasp_epsilon_outer)
                 };
-                hand.grasp(
-                    w,
-                    speed.min(p.gripper_speed),
-                    force.min(p.grasp_force),
-                    inner,
-                    outer,
-                )
-                .map_err(|e| franka_err("grasping", e))
+                let (speed, force) = (speed.min(p.gripper_speed), force.min(p.grasp_force));
+                self.hand_call("grasping", HAND_COMMAND_TIMEOUT, move |h| {
+                    h.grasp(w, speed, force, inner, outer)
+                })
             }
         }
     }
 
     fn home_gripper(&mut self) -> Result<()> {
-        self.hand()?
-            .homing()
-            .map_err(|e| franka_err("homing the hand", e))?;
+        self.hand_call("homing the hand", HAND_COMMAND_TIMEOUT, |h| h.homing())?;
         Ok(())
     }
 
     fn stop(&mut self) {
         let _ = self.robot.stop();
-        if let Some(g) = &self.gripper {
-            let _ = g.stop();
+        if self.gripper.is_some() {
+            let _ = self.hand_call("stopping the hand", HAND_STOP_TIMEOUT, |h| h.stop());
         }
     }
 

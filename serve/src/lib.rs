@@ -2,8 +2,11 @@
 //! worker thread owns the model; a bounded queue sits in front of it (full: 503 with
 //! `Retry-After`). Requests are decoded and checked before they queue (400 naming the field),
 //! time out as a whole (504, their work dropped), and free their slot when the client goes away.
-//! SIGTERM or Ctrl-C stops accepting, finishes what is in flight, and returns.
+//! SIGTERM or Ctrl-C drains (new work and `/healthz` answer 503 while what was admitted
+//! finishes), then closes the connections and returns. What one client
+//! connection may hold (a head's time and size, how many are open) is `connections`'.
 
+pub mod connections;
 pub mod metrics;
 pub mod worker;
 
@@ -47,6 +50,8 @@ pub struct ServeConfig {
     pub request_timeout: Duration,
     /// Largest request body, in bytes.
     pub max_body: usize,
+    /// Open client connections at most, and how long a request head may take.
+    pub limits: connections::Limits,
     /// Contact-GraspNet weights, for `/v1/propose` and `"propose": true`.
     pub proposer_checkpoint: Option<PathBuf>,
 }
@@ -78,6 +83,11 @@ struct AppState {
     jobs: mpsc::UnboundedSender<Job>,
     /// One permit per request admitted (waiting or running): `max_queue + 1`.
     slots: Arc<tokio::sync::Semaphore>,
+    /// One permit per body being read or decoded: `2 * (max_queue + 1)`, so that bodies in
+    /// memory stay within that many times --max-body however many clients send at once.
+    bodies: Arc<tokio::sync::Semaphore>,
+    /// Set at SIGTERM: new work and /healthz answer 503 while the admitted requests finish.
+    draining: AtomicBool,
     metrics: Arc<Metrics>,
     model: OnceLock<ModelInfo>,
     token: Option<String>,
@@ -231,6 +241,9 @@ async fn authorize(State(s): State<Arc<AppState>>, req: Request, next: Next) -> 
 /// still sending, reads the answer instead of a reset connection (nginx's lingering close).
 const DRAIN_LIMIT: usize = 256 << 20;
 
+/// Longest time a refused request's body is read (and discarded) before the refusal is sent.
+const REFUSAL_DRAIN: Duration = Duration::from_secs(2);
+
 /// The whole body, or 413 when it is larger than `max` bytes.
 async fn read_body(body: Body, max: usize) -> Result<Bytes, ApiError> {
     use http_body_util::BodyExt;
@@ -297,7 +310,22 @@ impl Drop for Admitted {
 }
 
 impl AppState {
+    /// 503 once the server is draining (SIGTERM): it takes no new work.
+    fn open(&self) -> Result<(), ApiError> {
+        if self.draining.load(Ordering::Relaxed) {
+            return Err(ApiError {
+                retry_after: Some(5),
+                ..ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "the server is shutting down: it finishes the requests it admitted and takes no new ones",
+                )
+            });
+        }
+        Ok(())
+    }
+
     fn ready(&self) -> Result<(), ApiError> {
+        self.open()?;
         match self.model.get() {
             Some(_) => Ok(()),
             None => Err(ApiError {
@@ -310,19 +338,24 @@ impl AppState {
         }
     }
 
+    /// 503 with `Retry-After`: the queue is full.
+    fn busy(&self) -> ApiError {
+        ApiError {
+            retry_after: Some(self.metrics.retry_after(self.max_queue)),
+            ..ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                format!(
+                    "the server is busy: {} requests are already waiting; retry later",
+                    self.max_queue
+                ),
+            )
+        }
+    }
+
     /// Queues `work` and waits for its answer until `deadline`.
     async fn run(&self, work: Work, deadline: tokio::time::Instant) -> Result<Done, ApiError> {
         let Ok(permit) = self.slots.clone().try_acquire_owned() else {
-            return Err(ApiError {
-                retry_after: Some(self.metrics.retry_after(self.max_queue)),
-                ..ApiError::new(
-                    StatusCode::SERVICE_UNAVAILABLE,
-                    format!(
-                        "the server is busy: {} requests are already waiting; retry later",
-                        self.max_queue
-                    ),
-                )
-            });
+            return Err(self.busy());
         };
         let slot = Arc::new(worker::Slot {
             work: std::sync::Mutex::new(Some(work)),
@@ -370,16 +403,37 @@ impl AppState {
         }
     }
 
-    /// The request body, read before `deadline` (408 after it) and within --max-body.
-    async fn body(&self, body: Body, deadline: tokio::time::Instant) -> Result<Bytes, ApiError> {
-        tokio::time::timeout_at(deadline, read_body(body, self.max_body))
+    /// The request body, read before `deadline` (408 after it) and within --max-body, with the
+    /// permit that counts it in memory until it is decoded; 503 when the queue is full already
+    /// (`for_the_queue`: work for the model), or as many bodies as the queue can take twice over
+    /// are being read.
+    async fn body(
+        &self,
+        body: Body,
+        deadline: tokio::time::Instant,
+        for_the_queue: bool,
+    ) -> Result<(Bytes, tokio::sync::OwnedSemaphorePermit), ApiError> {
+        // A full queue refuses before the body is decoded (the CPU a refusal costs is reading
+        // the bytes, not decoding images it will never use).
+        let reading = match for_the_queue && self.slots.available_permits() == 0 {
+            true => None,
+            false => self.bodies.clone().try_acquire_owned().ok(),
+        };
+        let Some(reading) = reading else {
+            // Read and discard what the client is sending, so that it gets this answer, not a
+            // reset connection; a body that trickles gets the answer after REFUSAL_DRAIN.
+            let _ = tokio::time::timeout(REFUSAL_DRAIN, read_body(body, 0)).await;
+            return Err(self.busy());
+        };
+        let bytes = tokio::time::timeout_at(deadline, read_body(body, self.max_body))
             .await
             .map_err(|_| {
                 ApiError::new(
                     StatusCode::REQUEST_TIMEOUT,
                     "the body did not arrive within --request-timeout",
                 )
-            })?
+            })??;
+        Ok((bytes, reading))
     }
 
     fn deadline(&self) -> tokio::time::Instant {
@@ -410,7 +464,7 @@ where
 async fn predict(State(s): State<Arc<AppState>>, body: Body) -> Result<Response, ApiError> {
     let deadline = s.deadline();
     s.ready()?;
-    let body = s.body(body, deadline).await?;
+    let (body, reading) = s.body(body, deadline, true).await?;
     let req = tokio::time::timeout_at(deadline, decode(body, |r: &api::PredictRequest| r.decode()))
         .await
         .map_err(|_| {
@@ -419,6 +473,7 @@ async fn predict(State(s): State<Arc<AppState>>, body: Body) -> Result<Response,
                 "decoding the request timed out",
             )
         })??;
+    drop(reading);
     let has_proposer = s.model.get().is_some_and(|m| m.proposer);
     if matches!(req.candidates, api::CandidateSource::Propose { .. }) && !has_proposer {
         return Err(InferError::Argument {
@@ -447,8 +502,9 @@ async fn predict(State(s): State<Arc<AppState>>, body: Body) -> Result<Response,
 async fn propose(State(s): State<Arc<AppState>>, body: Body) -> Result<Response, ApiError> {
     let deadline = s.deadline();
     s.ready()?;
-    let body = s.body(body, deadline).await?;
+    let (body, reading) = s.body(body, deadline, true).await?;
     let req = decode(body, |r: &api::ProposeRequest| r.decode()).await?;
+    drop(reading);
     if !s.model.get().is_some_and(|m| m.proposer) {
         return Err(InferError::Argument {
             what: "propose",
@@ -482,8 +538,12 @@ async fn propose(State(s): State<Arc<AppState>>, body: Body) -> Result<Response,
 /// The plan of `execute --dry-run`: planning needs no model, so it runs on the blocking pool.
 async fn plan(State(s): State<Arc<AppState>>, body: Body) -> Result<Response, ApiError> {
     let deadline = s.deadline();
-    let body = s.body(body, deadline).await?;
-    let work = tokio::task::spawn_blocking(move || plan_request(&body));
+    s.open()?;
+    let (body, reading) = s.body(body, deadline, false).await?;
+    let work = tokio::task::spawn_blocking(move || {
+        let _reading = reading;
+        plan_request(&body)
+    });
     let answer = tokio::time::timeout_at(deadline, work)
         .await
         .map_err(|_| ApiError::new(StatusCode::GATEWAY_TIMEOUT, "planning timed out"))?
@@ -537,14 +597,18 @@ async fn model(State(s): State<Arc<AppState>>) -> Result<Response, ApiError> {
 }
 
 async fn healthz(State(s): State<Arc<AppState>>) -> Response {
-    match s.model.get() {
-        Some(_) => axum::Json(serde_json::json!({"status": "ready"})).into_response(),
-        None => (
-            StatusCode::SERVICE_UNAVAILABLE,
-            axum::Json(serde_json::json!({"status": "loading"})),
-        )
-            .into_response(),
-    }
+    let status = match (s.draining.load(Ordering::Relaxed), s.model.get()) {
+        (true, _) => "draining",
+        (false, Some(_)) => {
+            return axum::Json(serde_json::json!({"status": "ready"})).into_response()
+        }
+        (false, None) => "loading",
+    };
+    (
+        StatusCode::SERVICE_UNAVAILABLE,
+        axum::Json(serde_json::json!({ "status": status })),
+    )
+        .into_response()
 }
 
 async fn metrics_text(State(s): State<Arc<AppState>>) -> Response {
@@ -614,6 +678,8 @@ impl Server {
         let state = Arc::new(AppState {
             jobs: jobs_tx,
             slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_queue.max(1) + 1)),
+            bodies: Arc::new(tokio::sync::Semaphore::new(2 * (cfg.max_queue.max(1) + 1))),
+            draining: AtomicBool::new(false),
             metrics: metrics.clone(),
             model: OnceLock::new(),
             token: cfg.token.clone(),
@@ -621,6 +687,7 @@ impl Server {
             request_timeout: cfg.request_timeout,
             max_body: cfg.max_body,
         });
+        let conn_metrics = metrics.clone();
         let (load_tx, load_rx) = oneshot::channel::<Result<(), InferError>>();
         let setup = WorkerSetup {
             model: cfg.model.clone(),
@@ -664,18 +731,24 @@ impl Server {
                 graspmolmo_model::collect_freed_memory();
             }
         });
-        let app = router(state);
+        let app = router(state.clone());
         let stop = async move {
             tokio::select! {
-                _ = shutdown => tracing::info!("shutting down: no new connections; finishing requests in flight"),
+                _ = shutdown => {}
                 // The sender is dropped without a message once the model loaded: keep serving.
-                _ = async { if stop_rx.await.is_err() { std::future::pending::<()>().await } } => {}
+                _ = async { if stop_rx.await.is_err() { std::future::pending::<()>().await } } => return,
             }
+            // Draining: still listening, so that clients get 503 (and /healthz "draining")
+            // instead of a refused connection, until every admitted request is answered.
+            tracing::info!("shutting down: finishing the requests in flight, refusing new ones");
+            state.draining.store(true, Ordering::Relaxed);
+            let _ = state.slots.acquire_many(state.max_queue as u32 + 1).await;
         };
-        let served = axum::serve(self.listener, app)
-            .with_graceful_shutdown(stop)
-            .await
-            .map_err(|e| ServeError::Io(e.to_string()));
+        let limits = connections::Limits {
+            max_connections: connections::fit_open_files(cfg.limits.max_connections),
+            ..cfg.limits
+        };
+        connections::serve(self.listener, app, limits, conn_metrics, stop).await;
         housekeeping.abort();
         // The router (and with it the queue's sender) is gone: the worker ends after its queue.
         let _ = tokio::task::spawn_blocking(move || worker.join()).await;
@@ -685,7 +758,7 @@ impl Server {
         {
             return Err(ServeError::Load(Box::new(e)));
         }
-        served
+        Ok(())
     }
 }
 

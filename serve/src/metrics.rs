@@ -1,5 +1,6 @@
 //! The service's Prometheus metrics (OpenMetrics text at `GET /metrics`): requests by endpoint and
-//! status, latency per endpoint and per stage, queue depth, and work dropped before it finished.
+//! status, latency per endpoint and per stage, queue depth, work dropped before it finished, and
+//! the connections open and closed by the server.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -47,6 +48,8 @@ pub struct Metrics {
     pub stages: Histograms<StageLabels>,
     pub queue_depth: Gauge,
     pub dropped: Family<ReasonLabels, Counter>,
+    pub connections: Gauge,
+    pub connections_closed: Family<ReasonLabels, Counter>,
     /// Running mean of the worker's time per job (microseconds), for `Retry-After`.
     service_us: AtomicU64,
 }
@@ -84,6 +87,18 @@ impl Default for Metrics {
             "Queued or running work dropped before it finished, by reason (timeout, disconnect)",
             dropped.clone(),
         );
+        let connections = Gauge::default();
+        registry.register(
+            "graspmolmo_connections",
+            "Open client connections (at most --max-connections)",
+            connections.clone(),
+        );
+        let connections_closed = Family::<ReasonLabels, Counter>::default();
+        registry.register(
+            "graspmolmo_connections_closed",
+            "Connections the server closed, by reason: header_timeout (no complete request head within --header-timeout, idle keep-alive included), evicted (the longest idle, to make room), refused (503: no room)",
+            connections_closed.clone(),
+        );
         Self {
             registry,
             requests,
@@ -91,6 +106,8 @@ impl Default for Metrics {
             stages,
             queue_depth,
             dropped,
+            connections,
+            connections_closed,
             service_us: AtomicU64::new(0),
         }
     }
@@ -121,6 +138,14 @@ impl Metrics {
 
     pub fn dropped(&self, reason: &str) {
         self.dropped
+            .get_or_create(&ReasonLabels {
+                reason: reason.to_string(),
+            })
+            .inc();
+    }
+
+    pub fn connection_closed(&self, reason: &str) {
+        self.connections_closed
             .get_or_create(&ReasonLabels {
                 reason: reason.to_string(),
             })

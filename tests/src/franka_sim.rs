@@ -1,5 +1,6 @@
 //! franka-sim as a test robot: a MuJoCo server speaking the FR3's network protocol (arm on TCP
-//! 1337 + UDP, hand on 1338) on 127.0.0.1, from the venv `tests/franka-sim/setup.sh` builds.
+//! 1337 + UDP, hand on 1338) on 127.0.0.1 (or in a network namespace of
+//! [`crate::arm_network`]), from the venv `tests/franka-sim/setup.sh` builds.
 //! One server at a time (the ports are fixed): [`FrankaSim::start`] holds a process-wide lock
 //! until the server is dropped, which kills it.
 
@@ -20,6 +21,11 @@ pub struct SimOptions {
     /// Abort a motion on a broken joint position/velocity/acceleration/jerk limit, as the
     /// real robot does (the reflex tests need it).
     pub enforce_motion_limits: bool,
+    /// Run the server inside this network namespace (see [`crate::arm_network`]), reached at
+    /// `address`.
+    pub netns: Option<String>,
+    /// Where the server is reached (127.0.0.1, or its namespace's address).
+    pub address: String,
 }
 
 impl Default for SimOptions {
@@ -27,6 +33,8 @@ impl Default for SimOptions {
         Self {
             object_width: Some(0.03),
             enforce_motion_limits: true,
+            netns: None,
+            address: "127.0.0.1".into(),
         }
     }
 }
@@ -37,6 +45,7 @@ pub struct FrankaSim {
     /// The server's stdout and stderr.
     pub log: PathBuf,
     tmp: PathBuf,
+    address: String,
     _lock: MutexGuard<'static, ()>,
 }
 
@@ -67,12 +76,12 @@ pub fn venv() -> Option<PathBuf> {
     }
 }
 
-fn port_open(port: u16) -> bool {
-    std::net::TcpStream::connect_timeout(
-        &([127, 0, 0, 1], port).into(),
-        std::time::Duration::from_millis(200),
-    )
-    .is_ok()
+fn port_open(address: &str, port: u16) -> bool {
+    let Ok(ip) = address.parse::<std::net::IpAddr>() else {
+        return false;
+    };
+    std::net::TcpStream::connect_timeout(&(ip, port).into(), std::time::Duration::from_millis(200))
+        .is_ok()
 }
 
 impl FrankaSim {
@@ -82,8 +91,9 @@ impl FrankaSim {
         let venv = venv()?;
         let lock = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
         assert!(
-            !port_open(1337),
-            "127.0.0.1:1337 is taken: another robot server is running"
+            !port_open(&options.address, 1337),
+            "{}:1337 is taken: another robot server is running",
+            options.address
         );
         let dir = std::env::temp_dir().join(format!(
             "franka-sim-{}-{}",
@@ -98,7 +108,14 @@ impl FrankaSim {
         // Ahead of everything else on the machine, as a robot's controller is: every 1 kHz cycle
         // the server misses it extrapolates, and the command after is judged against the guess.
         // (`nice` runs the server at normal priority where raising it is not allowed.)
-        let mut cmd = Command::new("nice");
+        let mut cmd = match &options.netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns, "nice"]);
+                c
+            }
+            None => Command::new("nice"),
+        };
         cmd.args(["-n", "-10"])
             .arg(venv.join("bin/run-franka-sim-server"))
             .args(["--physics", "mujoco"])
@@ -117,10 +134,18 @@ impl FrankaSim {
             child: Some(child),
             log,
             tmp: dir,
+            address: options.address.clone(),
             _lock: lock,
         };
         let check = Command::new(venv.join("bin/franka-sim-check"))
-            .args(["--host", "127.0.0.1", "--port", "1337", "--timeout", "120"])
+            .args([
+                "--host",
+                &options.address,
+                "--port",
+                "1337",
+                "--timeout",
+                "120",
+            ])
             .output()
             .expect("running franka-sim-check");
         if !check.status.success() {
@@ -182,7 +207,9 @@ impl Drop for FrankaSim {
         self.stop();
         // Let the ports close before the next server binds them.
         let t = std::time::Instant::now();
-        while (port_open(1337) || port_open(1338)) && t.elapsed().as_secs() < 10 {
+        while (port_open(&self.address, 1337) || port_open(&self.address, 1338))
+            && t.elapsed().as_secs() < 10
+        {
             std::thread::sleep(std::time::Duration::from_millis(50));
         }
         let _ = std::fs::remove_dir_all(&self.tmp);

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod arm_network;
 pub mod franka_sim;
 pub mod https;
 

@@ -4,6 +4,7 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::time::Duration;
 
+use graspmolmo_infer::serve::connections::Limits;
 use graspmolmo_infer::serve::{shutdown_signal, ServeConfig, Server};
 use graspmolmo_infer::InferError;
 use graspmolmo_weights::hub::ModelSource;
@@ -38,6 +39,12 @@ pub struct ServeCmd {
     /// Largest request body (413 above it): 64MiB, 512KiB, 1000000.
     #[arg(long, default_value = "64MiB", value_parser = parse_size)]
     max_body: usize,
+    /// Open client connections at most; when all are taken the longest idle one is closed, and with none idle a newcomer gets 503. Raises the open-file limit (ulimit -n) to fit, or serves fewer with a warning.
+    #[arg(long, default_value_t = Limits::default().max_connections)]
+    max_connections: usize,
+    /// Time a request's head (start line and headers, at most 64 KiB, else 431) may take to arrive; a kept-alive connection idle this long is closed too: 10s, 500ms.
+    #[arg(long, default_value = "10s", value_parser = parse_duration)]
+    header_timeout: Duration,
     /// Contact-GraspNet checkpoint for /v1/propose and "propose": true (default: $GRASPMOLMO_PROPOSER_CHECKPOINT or the cache of `graspmolmo fetch proposer`; without one, proposing answers 501).
     #[arg(long, conflicts_with = "no_proposer")]
     proposer_checkpoint: Option<PathBuf>,
@@ -116,6 +123,13 @@ impl ServeCmd {
             }
             None => None,
         };
+        if self.max_connections == 0 {
+            return Err(InferError::Argument {
+                what: "max-connections",
+                why: "must be at least 1".into(),
+            }
+            .into());
+        }
         if self.max_queue == 0 {
             return Err(InferError::Argument {
                 what: "max-queue",
@@ -150,6 +164,10 @@ impl ServeCmd {
             max_queue: self.max_queue,
             request_timeout: self.request_timeout,
             max_body: self.max_body,
+            limits: Limits {
+                max_connections: self.max_connections,
+                header_timeout: self.header_timeout,
+            },
             proposer_checkpoint,
         };
         let rt = tokio::runtime::Builder::new_multi_thread()
@@ -273,6 +291,7 @@ pub fn run_bench(
         max_queue,
         request_timeout: Duration::from_secs(600),
         max_body: 64 << 20,
+        limits: Limits::default(),
         proposer_checkpoint: None,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
