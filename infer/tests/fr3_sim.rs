@@ -392,25 +392,8 @@ fn a_robot_lost_mid_motion_is_a_communication_error_and_the_log_survives() {
         return;
     };
     prepare();
-    // `prepare` moved the arm home: its motion is already in the server's log. The stop must
-    // come 0.5 s into a motion of `execute`, so wait for one more.
-    let earlier = sim.log_count("Motion started");
     let log = sim.dir().join("lost.mcap");
-    let child = execute(pred, Some(&log), &[])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    assert!(
-        sim.wait_for_log_count(
-            "Motion started",
-            earlier + 1,
-            std::time::Duration::from_secs(60)
-        ),
-        "no motion started:\n{}",
-        sim.log_text()
-    );
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    let child = execute_until_moving(&sim, LOCAL, pred, &log);
     sim.stop();
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(5), "{}", text(&o));
@@ -465,6 +448,34 @@ fn twenty_executes_in_a_row_all_succeed() {
         runs - failures.len()
     );
     assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// An execute (logging to `log`) half a second into its first motion. (`prepare`'s homing is
+/// already in the server's log, so it waits for one motion more.)
+fn execute_until_moving(
+    sim: &FrankaSim,
+    host: &str,
+    pred: &Path,
+    log: &Path,
+) -> std::process::Child {
+    let earlier = sim.log_count("Motion started");
+    let child = execute_at(host, pred, Some(log), &[])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(
+        sim.wait_for_log_count(
+            "Motion started",
+            earlier + 1,
+            std::time::Duration::from_secs(60)
+        ),
+        "{}: no motion started:\n{}",
+        log.display(),
+        sim.log_text()
+    );
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    child
 }
 
 /// The child's output, or `None` (and the child killed) when it runs longer than `limit`.
@@ -546,24 +557,8 @@ fn faults_on_the_arms_network_mid_motion_stop_the_executor_and_the_arm_recovers_
         },
     ];
     for fault in &faults {
-        let earlier = sim.log_count("Motion started");
         let log = sim.dir().join(format!("{}.mcap", fault.name));
-        let child = execute_at(&host, pred, Some(&log), &[])
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        assert!(
-            sim.wait_for_log_count(
-                "Motion started",
-                earlier + 1,
-                std::time::Duration::from_secs(60)
-            ),
-            "{}: no motion started:\n{}",
-            fault.name,
-            sim.log_text()
-        );
-        std::thread::sleep(std::time::Duration::from_millis(500));
+        let child = execute_until_moving(&sim, &host, pred, &log);
         (fault.inject)(&net).unwrap();
         let t = std::time::Instant::now();
         let o = wait_or_kill(child, std::time::Duration::from_secs(90))

@@ -35,6 +35,165 @@ pub(crate) fn bad(path: &Path, reason: impl std::fmt::Display) -> DataError {
 /// The most rows decoded in one batch of a row group.
 const MAX_BATCH_ROWS: usize = 1 << 16;
 
+/// Deepest nesting of structs and containers accepted in a footer (parquet's own metadata nests
+/// about 6 deep).
+const MAX_FOOTER_DEPTH: usize = 64;
+
+/// Checks a file's footer (thrift compact protocol) before the parquet crate reads it: every
+/// value within the footer's bytes, nesting at most [`MAX_FOOTER_DEPTH`], and no container
+/// claiming more elements than it has bytes for (each element takes one at least). The crate
+/// itself spent 34 s of CPU on a 1.3 KB footer of the fuzzer's that claims billions of
+/// elements (fuzz/known/parquet/timeout-2313d6a8ee27c1): this walk is linear in its bytes.
+pub(crate) fn check_footer(file: &mut File) -> std::result::Result<(), String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let len = file.metadata().map_err(|e| e.to_string())?.len();
+    if len < 12 {
+        return Err(format!("{len} bytes: too short for a parquet file"));
+    }
+    let mut tail = [0u8; 8];
+    file.seek(SeekFrom::End(-8))
+        .and_then(|_| file.read_exact(&mut tail))
+        .map_err(|e| e.to_string())?;
+    if &tail[4..] != b"PAR1" {
+        return Err("no PAR1 magic at the end".into());
+    }
+    let footer = u64::from(u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]));
+    if footer + 12 > len {
+        return Err(format!("a footer of {footer} bytes in a file of {len}"));
+    }
+    let mut bytes = vec![0u8; footer as usize];
+    file.seek(SeekFrom::End(-8 - footer as i64))
+        .and_then(|_| file.read_exact(&mut bytes))
+        .map_err(|e| e.to_string())?;
+    file.seek(SeekFrom::Start(0)).map_err(|e| e.to_string())?;
+    let mut walk = Thrift {
+        bytes: &bytes,
+        at: 0,
+    };
+    walk.value(12, 0)
+}
+
+/// A walk over thrift compact-protocol values that reads nothing into memory.
+struct Thrift<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Thrift<'_> {
+    fn byte(&mut self) -> std::result::Result<u8, String> {
+        let b = *self
+            .bytes
+            .get(self.at)
+            .ok_or_else(|| format!("the footer ends inside a value (byte {})", self.at))?;
+        self.at += 1;
+        Ok(b)
+    }
+
+    fn varint(&mut self) -> std::result::Result<u64, String> {
+        let mut v = 0u64;
+        for shift in (0..70).step_by(7) {
+            let b = self.byte()?;
+            v |= u64::from(b & 0x7f) << shift.min(63);
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err(format!("an overlong varint at byte {}", self.at))
+    }
+
+    fn skip(&mut self, n: u64) -> std::result::Result<(), String> {
+        let left = (self.bytes.len() - self.at) as u64;
+        if n > left {
+            return Err(format!(
+                "a value of {n} bytes at byte {} of a {}-byte footer",
+                self.at,
+                self.bytes.len()
+            ));
+        }
+        self.at += n as usize;
+        Ok(())
+    }
+
+    /// `n` elements need `n` bytes at least.
+    fn count(&mut self, n: u64) -> std::result::Result<u64, String> {
+        let left = (self.bytes.len() - self.at) as u64;
+        if n > left {
+            return Err(format!(
+                "a container of {n} elements with {left} bytes left (byte {})",
+                self.at
+            ));
+        }
+        Ok(n)
+    }
+
+    /// One value of compact type `kind`.
+    fn value(&mut self, kind: u8, depth: usize) -> std::result::Result<(), String> {
+        if depth > MAX_FOOTER_DEPTH {
+            return Err(format!(
+                "nested deeper than {MAX_FOOTER_DEPTH} (byte {})",
+                self.at
+            ));
+        }
+        match kind {
+            // Booleans of a struct's field live in its header; a list's take a byte each.
+            1 | 2 => Ok(()),
+            3 => self.skip(1),
+            4..=6 => self.varint().map(drop),
+            7 => self.skip(8),
+            8 => {
+                let n = self.varint()?;
+                self.skip(n)
+            }
+            9 | 10 => {
+                let h = self.byte()?;
+                let n = match h >> 4 {
+                    15 => self.varint()?,
+                    n => u64::from(n),
+                };
+                let n = self.count(n)?;
+                let elem = h & 0x0f;
+                for _ in 0..n {
+                    if elem == 1 || elem == 2 {
+                        self.skip(1)?;
+                    } else {
+                        self.value(elem, depth + 1)?;
+                    }
+                }
+                Ok(())
+            }
+            11 => {
+                let n = self.varint()?;
+                if n == 0 {
+                    return Ok(());
+                }
+                let n = self.count(n.saturating_mul(2))? / 2;
+                let kv = self.byte()?;
+                for _ in 0..n {
+                    for t in [kv >> 4, kv & 0x0f] {
+                        if t == 1 || t == 2 {
+                            self.skip(1)?;
+                        } else {
+                            self.value(t, depth + 1)?;
+                        }
+                    }
+                }
+                Ok(())
+            }
+            12 => loop {
+                let h = self.byte()?;
+                if h == 0 {
+                    return Ok(());
+                }
+                if h >> 4 == 0 {
+                    self.varint()?; // the field id, in full
+                }
+                self.value(h & 0x0f, depth + 1)?;
+            },
+            k => Err(format!("unknown thrift type {k} at byte {}", self.at)),
+        }
+    }
+}
+
 impl ParquetFiles {
     /// `dir/data/*.parquet` (the Hugging Face layout), else `dir/*.parquet`; sorted by name.
     /// `split` keeps the files whose name starts with `<split>-` (or `<split>.`).
@@ -69,7 +228,8 @@ impl ParquetFiles {
         let mut groups = Vec::new();
         let mut rows: usize = 0;
         for (fi, f) in files.iter().enumerate() {
-            let file = File::open(f).map_err(|e| bad(f, e))?;
+            let mut file = File::open(f).map_err(|e| bad(f, e))?;
+            check_footer(&mut file).map_err(|e| bad(f, format!("malformed footer ({e})")))?;
             let b = super::third_party(|| ParquetRecordBatchReaderBuilder::try_new(file))
                 .map_err(|p| bad(f, format!("malformed footer ({p})")))?
                 .map_err(|e| bad(f, e))?;
@@ -408,6 +568,8 @@ mod tests {
             .collect();
         found.sort();
         assert!(found.len() >= 2, "{found:?}");
+        // And the footer whose element counts kept the crate busy for 34 s, refused at once.
+        found.push(dir.join("../../known/parquet/timeout-2313d6a8ee27c1"));
         for case in found {
             let bytes = std::fs::read(&case).unwrap();
             let dir = tempfile::tempdir().unwrap();
