@@ -39,11 +39,14 @@ const MAX_BATCH_ROWS: usize = 1 << 16;
 /// about 6 deep).
 const MAX_FOOTER_DEPTH: usize = 64;
 
-/// Checks a file's footer (thrift compact protocol) before the parquet crate reads it: every
-/// value within the footer's bytes, nesting at most [`MAX_FOOTER_DEPTH`], and no container
-/// claiming more elements than it has bytes for (each element takes one at least). The crate
-/// itself spent 34 s of CPU on a 1.3 KB footer of the fuzzer's that claims billions of
-/// elements (fuzz/known/parquet/timeout-2313d6a8ee27c1): this walk is linear in its bytes.
+/// Checks a file's footer (thrift compact protocol) before the parquet crate reads it. The
+/// crate reads each field of its metadata by field id, whatever wire type the bytes declare, and
+/// sizes a vector by a list's claimed length before reading it: a footer of the fuzzer's made it
+/// allocate terabytes (an i32 field read as the schema's list), another spent 34 s of CPU
+/// (fuzz/known/parquet/timeout-2313d6a8ee27c1). So every field the format defines must carry
+/// the format's wire type (lists their element type), every value must lie within the footer,
+/// nesting is at most [`MAX_FOOTER_DEPTH`], and no container may claim more elements than it has
+/// bytes for (each element takes one at least). The walk is linear in the footer's bytes.
 pub(crate) fn check_footer(file: &mut File) -> std::result::Result<(), String> {
     use std::io::{Read, Seek, SeekFrom};
     let len = file.metadata().map_err(|e| e.to_string())?.len();
@@ -70,8 +73,224 @@ pub(crate) fn check_footer(file: &mut File) -> std::result::Result<(), String> {
         bytes: &bytes,
         at: 0,
     };
-    walk.value(12, 0)
+    walk.value(STRUCT, Some(&FILE_METADATA), "FileMetaData", 0)
 }
+
+/// The thrift types of parquet's metadata (parquet.thrift), as far as the crate reads them.
+enum Ty {
+    Bool,
+    Byte,
+    I16,
+    I32,
+    I64,
+    Double,
+    Binary,
+    List(&'static Ty),
+    Struct(&'static str, &'static [(i16, Ty)]),
+}
+
+const STRUCT: u8 = 12;
+
+impl Ty {
+    /// Whether a value of compact wire type `kind` is one of this type.
+    fn accepts(&self, kind: u8) -> bool {
+        kind == match self {
+            Ty::Bool => return kind == 1 || kind == 2,
+            Ty::Byte => 3,
+            Ty::I16 => 4,
+            Ty::I32 => 5,
+            Ty::I64 => 6,
+            Ty::Double => 7,
+            Ty::Binary => 8,
+            Ty::List(_) => 9,
+            Ty::Struct(..) => STRUCT,
+        }
+    }
+}
+
+const EMPTY: Ty = Ty::Struct("(empty)", &[]);
+const KEY_VALUE: Ty = Ty::Struct("KeyValue", &[(1, Ty::Binary), (2, Ty::Binary)]);
+const TIME_UNIT: Ty = Ty::Struct("TimeUnit", &[(1, EMPTY), (2, EMPTY), (3, EMPTY)]);
+const LOGICAL_TYPE: Ty = Ty::Struct(
+    "LogicalType",
+    &[
+        (1, EMPTY),
+        (2, EMPTY),
+        (3, EMPTY),
+        (4, EMPTY),
+        (5, Ty::Struct("DecimalType", &[(1, Ty::I32), (2, Ty::I32)])),
+        (6, EMPTY),
+        (7, Ty::Struct("TimeType", &[(1, Ty::Bool), (2, TIME_UNIT)])),
+        (
+            8,
+            Ty::Struct("TimestampType", &[(1, Ty::Bool), (2, TIME_UNIT)]),
+        ),
+        (10, Ty::Struct("IntType", &[(1, Ty::Byte), (2, Ty::Bool)])),
+        (11, EMPTY),
+        (12, EMPTY),
+        (13, EMPTY),
+        (14, EMPTY),
+        (15, EMPTY),
+        (16, Ty::Struct("VariantType", &[(1, Ty::Byte)])),
+        (17, Ty::Struct("GeometryType", &[(1, Ty::Binary)])),
+        (
+            18,
+            Ty::Struct("GeographyType", &[(1, Ty::Binary), (2, Ty::I32)]),
+        ),
+    ],
+);
+const SCHEMA_ELEMENT: Ty = Ty::Struct(
+    "SchemaElement",
+    &[
+        (1, Ty::I32),
+        (2, Ty::I32),
+        (3, Ty::I32),
+        (4, Ty::Binary),
+        (5, Ty::I32),
+        (6, Ty::I32),
+        (7, Ty::I32),
+        (8, Ty::I32),
+        (9, Ty::I32),
+        (10, LOGICAL_TYPE),
+    ],
+);
+const STATISTICS: Ty = Ty::Struct(
+    "Statistics",
+    &[
+        (1, Ty::Binary),
+        (2, Ty::Binary),
+        (3, Ty::I64),
+        (4, Ty::I64),
+        (5, Ty::Binary),
+        (6, Ty::Binary),
+        (7, Ty::Bool),
+        (8, Ty::Bool),
+    ],
+);
+const COLUMN_META_DATA: Ty = Ty::Struct(
+    "ColumnMetaData",
+    &[
+        (1, Ty::I32),
+        (2, Ty::List(&Ty::I32)),
+        (3, Ty::List(&Ty::Binary)),
+        (4, Ty::I32),
+        (5, Ty::I64),
+        (6, Ty::I64),
+        (7, Ty::I64),
+        (8, Ty::List(&KEY_VALUE)),
+        (9, Ty::I64),
+        (10, Ty::I64),
+        (11, Ty::I64),
+        (12, STATISTICS),
+        (
+            13,
+            Ty::List(&Ty::Struct(
+                "PageEncodingStats",
+                &[(1, Ty::I32), (2, Ty::I32), (3, Ty::I32)],
+            )),
+        ),
+        (14, Ty::I64),
+        (15, Ty::I32),
+        (
+            16,
+            Ty::Struct(
+                "SizeStatistics",
+                &[
+                    (1, Ty::I64),
+                    (2, Ty::List(&Ty::I64)),
+                    (3, Ty::List(&Ty::I64)),
+                ],
+            ),
+        ),
+        (
+            17,
+            Ty::Struct(
+                "GeospatialStatistics",
+                &[
+                    (
+                        1,
+                        Ty::Struct(
+                            "BoundingBox",
+                            &[
+                                (1, Ty::Double),
+                                (2, Ty::Double),
+                                (3, Ty::Double),
+                                (4, Ty::Double),
+                                (5, Ty::Double),
+                                (6, Ty::Double),
+                                (7, Ty::Double),
+                                (8, Ty::Double),
+                            ],
+                        ),
+                    ),
+                    (2, Ty::List(&Ty::I32)),
+                ],
+            ),
+        ),
+    ],
+);
+const COLUMN_CHUNK: Ty = Ty::Struct(
+    "ColumnChunk",
+    &[
+        (1, Ty::Binary),
+        (2, Ty::I64),
+        (3, COLUMN_META_DATA),
+        (4, Ty::I64),
+        (5, Ty::I32),
+        (6, Ty::I64),
+        (7, Ty::I32),
+        (
+            8,
+            Ty::Struct(
+                "ColumnCryptoMetaData",
+                &[
+                    (1, EMPTY),
+                    (
+                        2,
+                        Ty::Struct(
+                            "EncryptionWithColumnKey",
+                            &[(1, Ty::List(&Ty::Binary)), (2, Ty::Binary)],
+                        ),
+                    ),
+                ],
+            ),
+        ),
+        (9, Ty::Binary),
+    ],
+);
+const ROW_GROUP: Ty = Ty::Struct(
+    "RowGroup",
+    &[
+        (1, Ty::List(&COLUMN_CHUNK)),
+        (2, Ty::I64),
+        (3, Ty::I64),
+        (
+            4,
+            Ty::List(&Ty::Struct(
+                "SortingColumn",
+                &[(1, Ty::I32), (2, Ty::Bool), (3, Ty::Bool)],
+            )),
+        ),
+        (5, Ty::I64),
+        (6, Ty::I64),
+        (7, Ty::I16),
+    ],
+);
+const AES: Ty = Ty::Struct("AesGcm", &[(1, Ty::Binary), (2, Ty::Binary), (3, Ty::Bool)]);
+const FILE_METADATA: Ty = Ty::Struct(
+    "FileMetaData",
+    &[
+        (1, Ty::I32),
+        (2, Ty::List(&SCHEMA_ELEMENT)),
+        (3, Ty::I64),
+        (4, Ty::List(&ROW_GROUP)),
+        (5, Ty::List(&KEY_VALUE)),
+        (6, Ty::Binary),
+        (7, Ty::List(&Ty::Struct("ColumnOrder", &[(1, EMPTY)]))),
+        (8, Ty::Struct("EncryptionAlgorithm", &[(1, AES), (2, AES)])),
+        (9, Ty::Binary),
+    ],
+);
 
 /// A walk over thrift compact-protocol values that reads nothing into memory.
 struct Thrift<'a> {
@@ -101,9 +320,12 @@ impl Thrift<'_> {
         Err(format!("an overlong varint at byte {}", self.at))
     }
 
+    fn left(&self) -> u64 {
+        (self.bytes.len() - self.at) as u64
+    }
+
     fn skip(&mut self, n: u64) -> std::result::Result<(), String> {
-        let left = (self.bytes.len() - self.at) as u64;
-        if n > left {
+        if n > self.left() {
             return Err(format!(
                 "a value of {n} bytes at byte {} of a {}-byte footer",
                 self.at,
@@ -115,27 +337,55 @@ impl Thrift<'_> {
     }
 
     /// `n` elements need `n` bytes at least.
-    fn count(&mut self, n: u64) -> std::result::Result<u64, String> {
-        let left = (self.bytes.len() - self.at) as u64;
-        if n > left {
+    fn count(&self, n: u64, what: &str) -> std::result::Result<u64, String> {
+        if n > self.left() {
             return Err(format!(
-                "a container of {n} elements with {left} bytes left (byte {})",
+                "{what}: {n} elements with {} bytes left (byte {})",
+                self.left(),
                 self.at
             ));
         }
         Ok(n)
     }
 
-    /// One value of compact type `kind`.
-    fn value(&mut self, kind: u8, depth: usize) -> std::result::Result<(), String> {
+    /// One element of a container: a bool takes a byte there.
+    fn element(
+        &mut self,
+        kind: u8,
+        expect: Option<&Ty>,
+        what: &str,
+        depth: usize,
+    ) -> std::result::Result<(), String> {
+        match kind {
+            1 | 2 => self.skip(1),
+            _ => self.value(kind, expect, what, depth),
+        }
+    }
+
+    /// One value of compact wire type `kind`, of the format's type `expect` where it has one.
+    fn value(
+        &mut self,
+        kind: u8,
+        expect: Option<&Ty>,
+        what: &str,
+        depth: usize,
+    ) -> std::result::Result<(), String> {
         if depth > MAX_FOOTER_DEPTH {
             return Err(format!(
-                "nested deeper than {MAX_FOOTER_DEPTH} (byte {})",
+                "{what}: nested deeper than {MAX_FOOTER_DEPTH} (byte {})",
                 self.at
             ));
         }
+        if let Some(t) = expect {
+            if !t.accepts(kind) {
+                return Err(format!(
+                    "{what}: wire type {kind} where the format has another (byte {})",
+                    self.at
+                ));
+            }
+        }
         match kind {
-            // Booleans of a struct's field live in its header; a list's take a byte each.
+            // Booleans of a struct's field live in its header.
             1 | 2 => Ok(()),
             3 => self.skip(1),
             4..=6 => self.varint().map(drop),
@@ -150,14 +400,22 @@ impl Thrift<'_> {
                     15 => self.varint()?,
                     n => u64::from(n),
                 };
-                let n = self.count(n)?;
+                let n = self.count(n, what)?;
                 let elem = h & 0x0f;
-                for _ in 0..n {
-                    if elem == 1 || elem == 2 {
-                        self.skip(1)?;
-                    } else {
-                        self.value(elem, depth + 1)?;
+                let inner = match expect {
+                    Some(Ty::List(inner)) => Some(*inner),
+                    _ => None,
+                };
+                if let Some(t) = inner {
+                    if n > 0 && !t.accepts(elem) {
+                        return Err(format!(
+                            "{what}: elements of wire type {elem} where the format has another (byte {})",
+                            self.at
+                        ));
                     }
+                }
+                for _ in 0..n {
+                    self.element(elem, inner, what, depth + 1)?;
                 }
                 Ok(())
             }
@@ -166,30 +424,44 @@ impl Thrift<'_> {
                 if n == 0 {
                     return Ok(());
                 }
-                let n = self.count(n.saturating_mul(2))? / 2;
+                let n = self.count(n.saturating_mul(2), what)? / 2;
                 let kv = self.byte()?;
                 for _ in 0..n {
-                    for t in [kv >> 4, kv & 0x0f] {
-                        if t == 1 || t == 2 {
-                            self.skip(1)?;
-                        } else {
-                            self.value(t, depth + 1)?;
-                        }
-                    }
+                    self.element(kv >> 4, None, what, depth + 1)?;
+                    self.element(kv & 0x0f, None, what, depth + 1)?;
                 }
                 Ok(())
             }
-            12 => loop {
-                let h = self.byte()?;
-                if h == 0 {
-                    return Ok(());
+            STRUCT => {
+                let fields: &[(i16, Ty)] = match expect {
+                    Some(Ty::Struct(_, f)) => f,
+                    _ => &[],
+                };
+                let mut id: i64 = 0;
+                loop {
+                    let h = self.byte()?;
+                    if h == 0 {
+                        return Ok(());
+                    }
+                    id = match h >> 4 {
+                        0 => {
+                            let z = self.varint()?;
+                            (z >> 1) as i64 ^ -((z & 1) as i64)
+                        }
+                        delta => id + i64::from(delta),
+                    };
+                    let field = fields.iter().find(|(f, _)| i64::from(*f) == id);
+                    let name = match (expect, field) {
+                        (Some(Ty::Struct(s, _)), Some(_)) => format!("{s} field {id}"),
+                        _ => what.to_string(),
+                    };
+                    self.value(h & 0x0f, field.map(|(_, t)| t), &name, depth + 1)?;
                 }
-                if h >> 4 == 0 {
-                    self.varint()?; // the field id, in full
-                }
-                self.value(h & 0x0f, depth + 1)?;
-            },
-            k => Err(format!("unknown thrift type {k} at byte {}", self.at)),
+            }
+            k => Err(format!(
+                "{what}: unknown thrift type {k} at byte {}",
+                self.at
+            )),
         }
     }
 }
