@@ -222,10 +222,7 @@ async fn authorize(State(s): State<Arc<AppState>>, req: Request, next: Next) -> 
                 .and_then(|v| v.to_str().ok())
                 .and_then(|v| v.strip_prefix("Bearer "));
             if !given.is_some_and(|g| same_secret(g.trim().as_bytes(), token.as_bytes())) {
-                // Read what the client is sending, so that it gets this answer, not a reset.
-                let _ =
-                    tokio::time::timeout(Duration::from_secs(10), read_body(req.into_body(), 0))
-                        .await;
+                discard_body(req.into_body(), Duration::from_secs(10)).await;
                 return ApiError::new(
                     StatusCode::UNAUTHORIZED,
                     "missing or wrong bearer token (Authorization: Bearer <token of --token-file>)",
@@ -243,6 +240,12 @@ const DRAIN_LIMIT: usize = 256 << 20;
 
 /// Longest time a refused request's body is read (and discarded) before the refusal is sent.
 const REFUSAL_DRAIN: Duration = Duration::from_secs(2);
+
+/// Reads and discards what the client is sending (for at most `within`), so that a refusal
+/// sent before the body was used reaches it instead of a reset connection.
+async fn discard_body(body: Body, within: Duration) {
+    let _ = tokio::time::timeout(within, read_body(body, 0)).await;
+}
 
 /// The whole body, or 413 when it is larger than `max` bytes.
 async fn read_body(body: Body, max: usize) -> Result<Bytes, ApiError> {
@@ -420,9 +423,8 @@ impl AppState {
             false => self.bodies.clone().try_acquire_owned().ok(),
         };
         let Some(reading) = reading else {
-            // Read and discard what the client is sending, so that it gets this answer, not a
-            // reset connection; a body that trickles gets the answer after REFUSAL_DRAIN.
-            let _ = tokio::time::timeout(REFUSAL_DRAIN, read_body(body, 0)).await;
+            // A body that trickles gets the answer after REFUSAL_DRAIN.
+            discard_body(body, REFUSAL_DRAIN).await;
             return Err(self.busy());
         };
         let bytes = tokio::time::timeout_at(deadline, read_body(body, self.max_body))
