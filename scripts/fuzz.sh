@@ -74,7 +74,9 @@ run_one() {
     local t="$1"
     mkdir -p "fuzz/corpus/$t" "fuzz/artifacts/$t"
     [ -d "$seeds/$t" ] && cp -n "$seeds/$t"/* "fuzz/corpus/$t/" 2>/dev/null || true
-    local start=$SECONDS
+    local start=$SECONDS stamp
+    # Findings are counted from this run (the folder keeps earlier runs' until removed).
+    stamp=$(mktemp)
     (cd fuzz && cargo +nightly fuzz run -s "$sanitizer" "$t" "corpus/$t" -- \
         -max_total_time="$time_s" -runs="$runs" -rss_limit_mb="$rss" -malloc_limit_mb="$rss" \
         -timeout="$timeout" -print_final_stats=1) >"$logs/$t.log" 2>&1 || true
@@ -83,7 +85,8 @@ run_one() {
     execs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$logs/$t.log" | grep -o '[0-9]*$' | tail -1)
     cov=$(grep -oE 'cov: [0-9]+' "$logs/$t.log" | tail -1 | grep -oE '[0-9]+')
     ft=$(grep -oE 'ft: [0-9]+' "$logs/$t.log" | tail -1 | grep -oE '[0-9]+')
-    crashes=$(find "fuzz/artifacts/$t" -type f \( -name 'crash-*' -o -name 'oom-*' -o -name 'timeout-*' \) | wc -l)
+    crashes=$(find "fuzz/artifacts/$t" -type f -newer "$stamp" \( -name 'crash-*' -o -name 'oom-*' -o -name 'timeout-*' \) | wc -l)
+    rm -f "$stamp"
     printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$t" "$secs" "${execs:-?}" "${cov:-?}" "${ft:-?}" "$crashes"
 }
 export -f run_one

@@ -43,7 +43,7 @@ const MAX_FOOTER_DEPTH: usize = 64;
 /// crate reads each field of its metadata by field id, whatever wire type the bytes declare, and
 /// sizes a vector by a list's claimed length before reading it: a footer of the fuzzer's made it
 /// allocate terabytes (an i32 field read as the schema's list), another spent 34 s of CPU
-/// (fuzz/known/parquet/timeout-2313d6a8ee27c1). So every field the format defines must carry
+/// (fuzz/regressions/parquet/timeout-2313d6a8ee27c1). So every field the format defines must carry
 /// the format's wire type (lists their element type), every value must lie within the footer,
 /// nesting is at most [`MAX_FOOTER_DEPTH`], and no container may claim more elements than it has
 /// bytes for (each element takes one at least). The walk is linear in the footer's bytes.
@@ -72,6 +72,7 @@ pub(crate) fn check_footer(file: &mut File) -> std::result::Result<(), String> {
     let mut walk = Thrift {
         bytes: &bytes,
         at: 0,
+        ran_out: false,
     };
     walk.value(STRUCT, Some(&FILE_METADATA), "FileMetaData", 0)
 }
@@ -296,14 +297,17 @@ const FILE_METADATA: Ty = Ty::Struct(
 struct Thrift<'a> {
     bytes: &'a [u8],
     at: usize,
+    /// Set when a value was cut off by the end of `bytes` (a page header read in part is read
+    /// again with more bytes).
+    ran_out: bool,
 }
 
 impl Thrift<'_> {
     fn byte(&mut self) -> std::result::Result<u8, String> {
-        let b = *self
-            .bytes
-            .get(self.at)
-            .ok_or_else(|| format!("the footer ends inside a value (byte {})", self.at))?;
+        let Some(&b) = self.bytes.get(self.at) else {
+            self.ran_out = true;
+            return Err(format!("the bytes end inside a value (byte {})", self.at));
+        };
         self.at += 1;
         Ok(b)
     }
@@ -320,14 +324,35 @@ impl Thrift<'_> {
         Err(format!("an overlong varint at byte {}", self.at))
     }
 
+    /// A zigzag integer of compact wire type `kind` (4: i16, 5: i32, 6: i64), within its type's
+    /// range (the parquet crate would cut a longer one to the type's bits: an i32 of
+    /// -2,818,572,288 read as 1.4 GB).
+    fn int(&mut self, kind: u8) -> std::result::Result<i64, String> {
+        let at = self.at;
+        let z = self.varint()?;
+        let v = (z >> 1) as i64 ^ -((z & 1) as i64);
+        let fits = match kind {
+            4 => i16::try_from(v).is_ok(),
+            5 => i32::try_from(v).is_ok(),
+            _ => true,
+        };
+        if !fits {
+            return Err(format!(
+                "the integer {v} at byte {at} is out of its type's range"
+            ));
+        }
+        Ok(v)
+    }
+
     fn left(&self) -> u64 {
         (self.bytes.len() - self.at) as u64
     }
 
     fn skip(&mut self, n: u64) -> std::result::Result<(), String> {
         if n > self.left() {
+            self.ran_out = true;
             return Err(format!(
-                "a value of {n} bytes at byte {} of a {}-byte footer",
+                "a value of {n} bytes at byte {} of {}",
                 self.at,
                 self.bytes.len()
             ));
@@ -337,8 +362,9 @@ impl Thrift<'_> {
     }
 
     /// `n` elements need `n` bytes at least.
-    fn count(&self, n: u64, what: &str) -> std::result::Result<u64, String> {
+    fn count(&mut self, n: u64, what: &str) -> std::result::Result<u64, String> {
         if n > self.left() {
+            self.ran_out = true;
             return Err(format!(
                 "{what}: {n} elements with {} bytes left (byte {})",
                 self.left(),
@@ -388,7 +414,7 @@ impl Thrift<'_> {
             // Booleans of a struct's field live in its header.
             1 | 2 => Ok(()),
             3 => self.skip(1),
-            4..=6 => self.varint().map(drop),
+            4..=6 => self.int(kind).map(drop),
             7 => self.skip(8),
             8 => {
                 let n = self.varint()?;
@@ -437,26 +463,15 @@ impl Thrift<'_> {
                     Some(Ty::Struct(_, f)) => f,
                     _ => &[],
                 };
+                let name = match expect {
+                    Some(Ty::Struct(s, _)) => s,
+                    _ => what,
+                };
                 let mut id: i64 = 0;
-                loop {
-                    let h = self.byte()?;
-                    if h == 0 {
-                        return Ok(());
-                    }
-                    id = match h >> 4 {
-                        0 => {
-                            let z = self.varint()?;
-                            (z >> 1) as i64 ^ -((z & 1) as i64)
-                        }
-                        delta => id + i64::from(delta),
-                    };
-                    let field = fields.iter().find(|(f, _)| i64::from(*f) == id);
-                    let name = match (expect, field) {
-                        (Some(Ty::Struct(s, _)), Some(_)) => format!("{s} field {id}"),
-                        _ => what.to_string(),
-                    };
-                    self.value(h & 0x0f, field.map(|(_, t)| t), &name, depth + 1)?;
+                while let Some(kind) = self.field(&mut id)? {
+                    self.field_value(fields, name, id, kind, depth + 1)?;
                 }
+                Ok(())
             }
             k => Err(format!(
                 "{what}: unknown thrift type {k} at byte {}",
@@ -464,6 +479,197 @@ impl Thrift<'_> {
             )),
         }
     }
+
+    /// A struct field's header: its wire type, with `id` advanced to its id; `None` at the
+    /// struct's end.
+    fn field(&mut self, id: &mut i64) -> std::result::Result<Option<u8>, String> {
+        let h = self.byte()?;
+        if h == 0 {
+            return Ok(None);
+        }
+        *id = match h >> 4 {
+            0 => {
+                let z = self.varint()?;
+                (z >> 1) as i64 ^ -((z & 1) as i64)
+            }
+            delta => *id + i64::from(delta),
+        };
+        Ok(Some(h & 0x0f))
+    }
+
+    /// The value of field `id` of struct `name`, checked against the format's type for it.
+    fn field_value(
+        &mut self,
+        fields: &[(i16, Ty)],
+        name: &str,
+        id: i64,
+        kind: u8,
+        depth: usize,
+    ) -> std::result::Result<(), String> {
+        let field = fields.iter().find(|(f, _)| i64::from(*f) == id);
+        let what = match field {
+            Some(_) => format!("{name} field {id}"),
+            None => name.to_string(),
+        };
+        self.value(kind, field.map(|(_, t)| t), &what, depth)
+    }
+
+    /// One PageHeader, checked as [`Thrift::value`] checks the footer; returns its
+    /// `uncompressed_page_size` and `compressed_page_size` (fields 2 and 3; the second is the
+    /// bytes of the page after the header).
+    fn page_header(&mut self) -> std::result::Result<(i64, i64), String> {
+        let mut id: i64 = 0;
+        let mut sizes = [None, None];
+        while let Some(kind) = self.field(&mut id)? {
+            match id {
+                2 | 3 if kind == 5 => sizes[id as usize - 2] = Some(self.int(kind)?),
+                _ => self.field_value(PAGE_HEADER, "PageHeader", id, kind, 1)?,
+            }
+        }
+        match sizes {
+            [Some(u), Some(c)] => Ok((u, c)),
+            _ => Err(
+                "PageHeader: no uncompressed_page_size or compressed_page_size (fields 2, 3)"
+                    .into(),
+            ),
+        }
+    }
+}
+
+/// PageHeader's fields (parquet.thrift); field 3 (compressed_page_size) is read by
+/// [`Thrift::page_header`] itself.
+const PAGE_HEADER: &[(i16, Ty)] = &[
+    (1, Ty::I32),
+    (2, Ty::I32),
+    (3, Ty::I32),
+    (4, Ty::I32),
+    (
+        5,
+        Ty::Struct(
+            "DataPageHeader",
+            &[
+                (1, Ty::I32),
+                (2, Ty::I32),
+                (3, Ty::I32),
+                (4, Ty::I32),
+                (5, STATISTICS),
+            ],
+        ),
+    ),
+    (6, EMPTY),
+    (
+        7,
+        Ty::Struct(
+            "DictionaryPageHeader",
+            &[(1, Ty::I32), (2, Ty::I32), (3, Ty::Bool)],
+        ),
+    ),
+    (
+        8,
+        Ty::Struct(
+            "DataPageHeaderV2",
+            &[
+                (1, Ty::I32),
+                (2, Ty::I32),
+                (3, Ty::I32),
+                (4, Ty::I32),
+                (5, Ty::I32),
+                (6, Ty::I32),
+                (7, Ty::Bool),
+                (8, STATISTICS),
+            ],
+        ),
+    ),
+];
+
+/// Bytes read first for a page header (read again with twice as many, up to the end of its
+/// column chunk, when a value runs past them).
+const PAGE_HEADER_PROBE: u64 = 4096;
+
+/// The most a page of `codec` can grow when decompressed, where the format bounds it: zstd's
+/// densest block (RLE: 4 bytes for a 128 KiB block) and snappy's (a 3-byte copy for 64 bytes),
+/// rounded up; an uncompressed page is its own size. Other codecs are not built in (the
+/// parquet crate refuses their pages).
+fn max_expansion(codec: parquet::basic::Compression) -> Option<i64> {
+    use parquet::basic::Compression;
+    match codec {
+        Compression::UNCOMPRESSED => Some(1),
+        Compression::SNAPPY => Some(32),
+        Compression::ZSTD(_) => Some(32_768),
+        _ => None,
+    }
+}
+
+/// Walks the page headers of one column chunk as the parquet crate will read them (from the
+/// dictionary page, or the first data page, through the chunk's compressed size, each page
+/// after the previous one's `compressed_page_size`), checking each as the footer is checked: the
+/// crate skips a page header's unknown fields by the counts they claim
+/// (fuzz/regressions/parquet/timeout-82da2ae2f3859b kept it busy for 47 s of CPU), and it
+/// allocates the `uncompressed_page_size` a header claims before decompressing (1.4 GB for a
+/// 1.3 KB file, fuzz/regressions/parquet/timeout-ff6719a093c3dd), so that size must be one the
+/// codec can produce from the page's bytes.
+fn check_pages(
+    file: &mut File,
+    file_len: u64,
+    chunk: &parquet::file::metadata::ColumnChunkMetaData,
+) -> std::result::Result<(), String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let start = chunk
+        .dictionary_page_offset()
+        .unwrap_or(chunk.data_page_offset());
+    let size = chunk.compressed_size();
+    let end = u64::try_from(start)
+        .ok()
+        .zip(u64::try_from(size).ok())
+        .and_then(|(s, n)| s.checked_add(n))
+        .filter(|&e| e <= file_len)
+        .ok_or_else(|| {
+            format!("its pages at byte {start}, {size} bytes, in a file of {file_len}")
+        })?;
+    let mut at = start as u64;
+    let mut buf = Vec::new();
+    while at < end {
+        let rest = end - at;
+        let mut want = PAGE_HEADER_PROBE.min(rest);
+        let (header, page) = loop {
+            buf.resize(want as usize, 0);
+            file.seek(SeekFrom::Start(at))
+                .and_then(|_| file.read_exact(&mut buf))
+                .map_err(|e| e.to_string())?;
+            let mut walk = Thrift {
+                bytes: &buf,
+                at: 0,
+                ran_out: false,
+            };
+            match walk.page_header() {
+                Ok((unpacked, page)) => {
+                    let most =
+                        max_expansion(chunk.compression()).map(|r| r.saturating_mul(page.max(0)));
+                    if unpacked < 0 || most.is_some_and(|m| unpacked > m) {
+                        return Err(format!(
+                            "the page at byte {at} claims {unpacked} bytes uncompressed from {page} bytes of {}",
+                            chunk.compression()
+                        ));
+                    }
+                    break (walk.at as u64, page);
+                }
+                Err(_) if walk.ran_out && want < rest => want = want.saturating_mul(2).min(rest),
+                Err(e) => return Err(format!("the page header at byte {at}: {e}")),
+            }
+        };
+        at = u64::try_from(page)
+            .ok()
+            .and_then(|p| p.checked_add(header))
+            .filter(|&n| n <= rest)
+            .map(|n| at + n)
+            .ok_or_else(|| {
+                format!(
+                    "the page at byte {at} claims {page} bytes with {} left in its column chunk",
+                    rest - header
+                )
+            })?;
+    }
+    Ok(())
 }
 
 impl ParquetFiles {
@@ -580,6 +786,23 @@ impl ParquetFiles {
             }
         }
         let mask = ProjectionMask::roots(b.parquet_schema(), roots);
+        if let Some(group) = b.metadata().row_groups().get(gi) {
+            let mut raw = File::open(path).map_err(|e| bad(path, e))?;
+            let len = raw.metadata().map_err(|e| bad(path, e))?.len();
+            for (i, chunk) in group.columns().iter().enumerate() {
+                if mask.leaf_included(i) {
+                    check_pages(&mut raw, len, chunk).map_err(|e| {
+                        bad(
+                            path,
+                            format!(
+                                "row group {gi}, column {}: malformed pages ({e})",
+                                chunk.column_path()
+                            ),
+                        )
+                    })?;
+                }
+            }
+        }
         let reader = b
             .with_projection(mask)
             .with_row_groups(vec![gi])
@@ -828,10 +1051,14 @@ mod tests {
     use crate::datasets::pixmo::{PixmoKind, PixmoSet};
 
     #[test]
-    fn footers_the_parquet_reader_panics_on_are_errors_naming_the_file() {
+    fn footers_and_pages_the_parquet_reader_panics_or_stalls_on_are_errors_naming_the_file() {
         // Found by the `parquet` target (docs/fuzzing.md): footers whose thrift the parquet
         // crate unwraps, or whose sizes overflow its allocations (panics inside it that reached
-        // the caller before the guard).
+        // the caller before the guard); a footer and a page header whose claimed counts kept
+        // its thrift decoder busy for 34 s and 47 s; a page header claiming 1.4 GB uncompressed
+        // from a kilobyte, which it allocated. The first kind is refused on open, the pages
+        // when the rows are read (as the fuzz target reads them).
+        let pages = ["timeout-82da2ae2f3859b", "timeout-ff6719a093c3dd"];
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions/parquet");
         let mut found: Vec<_> = std::fs::read_dir(&dir)
             .unwrap()
@@ -839,9 +1066,14 @@ mod tests {
             .map(|e| e.path())
             .collect();
         found.sort();
-        assert!(found.len() >= 2, "{found:?}");
-        // And the footer whose element counts kept the crate busy for 34 s, refused at once.
-        found.push(dir.join("../../known/parquet/timeout-2313d6a8ee27c1"));
+        let names: Vec<_> = found
+            .iter()
+            .filter_map(|p| p.file_name()?.to_str().map(String::from))
+            .collect();
+        assert!(found.len() >= 6, "{names:?}");
+        for p in pages {
+            assert!(names.iter().any(|n| n == p), "{p} missing from {names:?}");
+        }
         for case in found {
             let bytes = std::fs::read(&case).unwrap();
             let dir = tempfile::tempdir().unwrap();
@@ -849,19 +1081,141 @@ mod tests {
             let file = dir.path().join("data/train-00000-of-00001.parquet");
             // The first byte chose the reader (a PixMo kind, or 6: question/answer rows).
             std::fs::write(&file, &bytes[1..]).unwrap();
-            let kind = PixmoKind::parse(PixmoKind::NAMES[bytes[0] as usize % 7 % 6]).unwrap();
-            let e = PixmoSet::open(kind, dir.path(), Some("train")).unwrap_err();
-            let msg = e.to_string();
+            let which = bytes[0] as usize % 7;
+            let name = case.file_name().unwrap().to_string_lossy().to_string();
+            let msg = if which == 6 {
+                QaSet::open(dir.path(), Some("train"), "question", "answer", "image")
+                    .and_then(|set| set.row(0).map(drop))
+            } else {
+                let kind = PixmoKind::parse(PixmoKind::NAMES[which]).unwrap();
+                PixmoSet::open(kind, dir.path(), Some("train")).and_then(|set| set.row(0).map(drop))
+            }
+            .unwrap_err()
+            .to_string();
             assert!(
                 msg.contains("train-00000-of-00001.parquet"),
-                "{}: {msg}",
-                case.display()
+                "{name}: {msg}"
             );
-            assert!(
-                msg.contains("malformed footer"),
-                "{}: {msg}",
-                case.display()
-            );
+            let expected = if pages.contains(&name.as_str()) {
+                "malformed pages"
+            } else {
+                "malformed footer"
+            };
+            assert!(msg.contains(expected), "{name}: {msg}");
+        }
+    }
+
+    /// A question/answer shard of `rows` rows written by the parquet crate itself, without
+    /// dictionaries (so the first page is a data page), in `codec`.
+    fn qa_shard(rows: usize, codec: parquet::basic::Compression) -> Vec<u8> {
+        use arrow_array::StringArray;
+        use parquet::arrow::ArrowWriter;
+        use parquet::file::properties::WriterProperties;
+        let column =
+            |text: &str| -> ArrayRef { Arc::new(StringArray::from(vec![text.to_string(); rows])) };
+        let batch = RecordBatch::try_from_iter([
+            ("question", column("which is the handle?")),
+            ("answer", column("the mug's")),
+            ("image", column("http://x/a.jpg")),
+        ])
+        .unwrap();
+        let props = WriterProperties::builder()
+            .set_dictionary_enabled(false)
+            .set_compression(codec)
+            .build();
+        let mut out = Vec::new();
+        let mut w = ArrowWriter::try_new(&mut out, batch.schema(), Some(props)).unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+        out
+    }
+
+    fn qa_set(bytes: &[u8]) -> (tempfile::TempDir, Result<QaSet>) {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("data")).unwrap();
+        std::fs::write(dir.path().join("data/train-00000-of-00001.parquet"), bytes).unwrap();
+        let set = QaSet::open(dir.path(), Some("train"), "question", "answer", "image");
+        (dir, set)
+    }
+
+    #[test]
+    fn a_page_claiming_more_bytes_than_its_codec_can_produce_is_refused_before_it_is_read() {
+        use parquet::basic::{Compression, ZstdLevel};
+        // Files the crate writes pass the page check, a highly compressible zstd column
+        // included (2 x 100,000 repeated strings).
+        for (rows, codec) in [
+            (3, Compression::UNCOMPRESSED),
+            (3, Compression::SNAPPY),
+            (100_000, Compression::ZSTD(ZstdLevel::try_new(19).unwrap())),
+        ] {
+            let (_dir, set) = qa_set(&qa_shard(rows, codec));
+            let set = set.unwrap();
+            assert_eq!(set.len(), rows);
+            let row = set.row(rows - 1).unwrap();
+            assert_eq!(row.answer, "the mug's", "{codec}");
+        }
+        // The first page header follows the magic: field 1 (the page type), then field 2, the
+        // uncompressed size, which for an uncompressed page equals field 3's. One more byte
+        // than the page holds (the same varint length) is refused, naming the column.
+        let mut bytes = qa_shard(1, Compression::UNCOMPRESSED);
+        assert_eq!(&bytes[4..7], &[0x15, 0x00, 0x15], "a data page's header");
+        let (z, len) = (bytes[7], 1);
+        assert!(z < 0x7e, "a one-byte size: {z:#x}");
+        assert_eq!(bytes[7 + len], 0x15, "field 3 next");
+        assert_eq!(bytes[8 + len], z, "uncompressed = compressed");
+        bytes[7] = z + 2;
+        let (_dir, set) = qa_set(&bytes);
+        let msg = set.unwrap().row(0).unwrap_err().to_string();
+        assert!(
+            msg.contains("column \"question\": malformed pages"),
+            "{msg}"
+        );
+        assert!(
+            msg.contains(&format!(
+                "claims {} bytes uncompressed from {}",
+                z / 2 + 1,
+                z / 2
+            )),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn shards_pyarrow_writes_pass_the_checks_and_read_back_as_written() {
+        // tests/fixtures/datasets/parquet/make.py: dictionary pages, data pages v1 and v2, page
+        // statistics and indexes, checksums, nulls, many pages and row groups, three codecs.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/datasets/parquet");
+        let expected: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("expected.json")).unwrap()).unwrap();
+        let files = expected["files"].as_object().unwrap();
+        assert_eq!(files.len(), 4);
+        for (name, file) in files {
+            let (_tmp, set) = qa_set(&std::fs::read(dir.join(format!("{name}.parquet"))).unwrap());
+            let set = set.unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(set.len() as u64, file["rows"].as_u64().unwrap(), "{name}");
+            for (i, row) in expected["rows"].as_object().unwrap() {
+                let got = set.row(i.parse().unwrap());
+                match row["answer"].as_str() {
+                    Some(answer) => {
+                        let got = got.unwrap_or_else(|e| panic!("{name} row {i}: {e}"));
+                        assert_eq!(got.answer, answer, "{name} row {i}");
+                        assert_eq!(got.question, row["question"].as_str().unwrap());
+                        let url = match got.image {
+                            RowImage::Url { url, .. } => url,
+                            RowImage::Bytes(_) => panic!("{name} row {i}: bytes"),
+                        };
+                        assert_eq!(url, row["image"].as_str().unwrap());
+                    }
+                    // A null answer is the row's error, after its pages were read.
+                    None => {
+                        let msg = got.unwrap_err().to_string();
+                        assert!(
+                            msg.contains("answer is not a string"),
+                            "{name} row {i}: {msg}"
+                        );
+                    }
+                }
+            }
         }
     }
 }
