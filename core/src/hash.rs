@@ -1,5 +1,5 @@
 //! Content hashes as the project writes them: lower-case hex of sha256 (the checksums of
-//! downloads, the image cache's names, `inspect`'s image digests).
+//! downloads, the image cache's names, `inspect`'s image digests, the prefix cache's frame keys).
 
 use std::io::Read;
 use std::path::Path;
@@ -14,6 +14,15 @@ pub fn hex(bytes: &[u8]) -> String {
 /// sha256 of `bytes`, in hex.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
+}
+
+/// sha256 of the concatenation of `parts` (a key of several fields, hashed without copying them).
+pub fn sha256_of(parts: &[&[u8]]) -> [u8; 32] {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update(p);
+    }
+    h.finalize().into()
 }
 
 /// sha256 of a file, streamed in 1 MiB reads, in hex.

@@ -386,6 +386,11 @@ impl Processor {
         Ok(ids)
     }
 
+    /// The user turn of `message` alone (what follows BOS and the image block).
+    pub fn user_turn(&self, message: &str) -> Result<Vec<u32>> {
+        encode_user_turn(&self.tokenizer, message)
+    }
+
     /// The user turn of `message` appended to the image prefix of `inputs` (same image, new prompt).
     pub fn with_prompt(&self, inputs: &MolmoInputs, message: &str) -> Result<Vec<u32>> {
         let n = inputs.image_prefix_len(&self.tokenizer.special());

@@ -467,13 +467,50 @@ fn predict_many_encodes_once_and_equals_single_predictions() {
         .predict_many(frame, &tasks, &[&grasps, &grasps[..grasps.len() / 2]])
         .unwrap();
     assert_eq!(predictor.runner.model.vision_encodings() - before, 1);
+    assert!(both.iter().all(|p| !p.timings.prefix_cached));
+    // The same frame again: its prefix comes from the cache (no vision encoding), the answers
+    // are the same, and each equals the one-pass run of its whole prompt (no prefix).
     for (task, (p, set)) in tasks
         .iter()
         .zip(both.iter().zip([&grasps[..], &grasps[..grasps.len() / 2]]))
     {
         let single = predictor.predict(frame, task, set).unwrap();
         assert_eq!(&single, p);
+        assert!(single.timings.prefix_cached);
+        assert_eq!(single.timings.vision_ms, 0.0);
         assert!(p.chosen().is_some());
+        let one_pass = predictor
+            .runner
+            .generate(Some(&rgb), &p.prompt, &predictor.options.generation)
+            .unwrap();
+        assert_eq!(one_pass.token_ids, p.token_ids, "{task}");
+    }
+    // Two singles and the two generate calls: one encoding each for the latter only.
+    assert_eq!(predictor.runner.model.vision_encodings() - before, 3);
+    let stats = predictor.prefixes.stats();
+    assert_eq!((stats.entries, stats.hits, stats.misses), (1, 2, 1));
+    // Without a cache every call encodes the frame again, with the same answers.
+    let uncached =
+        GraspPredictor::load(&source, DType::F32, &Device::Cpu, predictor.options.clone())
+            .unwrap()
+            .with_prefix_cache(0);
+    for _ in 0..2 {
+        let again = uncached.predict(frame, tasks[0], &grasps).unwrap();
+        assert_eq!(again, both[0]);
+        assert!(!again.timings.prefix_cached);
+    }
+    assert_eq!(uncached.runner.model.vision_encodings(), 2);
+
+    // Speculative decoding (drafts from the prompt, then from the earlier answers): the same
+    // predictions, call after call.
+    let mut drafting = predictor.options.clone();
+    drafting.generation.draft = Some(Default::default());
+    let speculative = GraspPredictor::load(&source, DType::F32, &Device::Cpu, drafting).unwrap();
+    for _ in 0..2 {
+        let again = speculative
+            .predict_many(frame, &tasks, &[&grasps, &grasps[..grasps.len() / 2]])
+            .unwrap();
+        assert_eq!(again, both);
     }
 }
 

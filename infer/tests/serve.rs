@@ -241,8 +241,28 @@ fn served_predictions_equal_predict_json_for_one_task_and_two() {
     let s = Serve::start(&["--no-proposer"]);
     let c = s.client(None);
     let local = predict_local(&TASKS[..2]);
-    assert_same(&served(&c, &TASKS[..1]), &local[..1]);
-    assert_same(&served(&c, &TASKS[..2]), &local);
+    let first = served(&c, &TASKS[..1]);
+    assert_eq!(first[0]["timings"]["prefix_cached"], false, "{}", first[0]);
+    assert_same(&first, &local[..1]);
+    // The same frame again: its prefix comes from the worker's cache, the answers are the same.
+    let second = served(&c, &TASKS[..2]);
+    for p in &second {
+        assert_eq!(p["timings"]["prefix_cached"], true, "{p}");
+        assert_eq!(p["timings"]["vision_ms"], 0.0, "{p}");
+    }
+    assert_same(&second, &local);
+    let text = s.metrics();
+    assert_eq!(
+        metric_in(
+            &text,
+            "graspmolmo_prefix_cache_lookups_total{outcome=\"hit\"}"
+        ),
+        1.0
+    );
+    assert!(
+        metric_in(&text, "graspmolmo_prefix_cache_bytes") > 0.0,
+        "{text}"
+    );
     // The response is the CLI's shape: an object for one task, a list for two.
     let (status, _, one) = post_raw(
         &s.addr,
@@ -267,6 +287,16 @@ fn served_predictions_equal_predict_json_for_one_task_and_two() {
     assert_eq!(m["dtype"], "f32");
     assert_eq!(m["device"], "cpu");
     assert!(m["parameters"].as_u64().unwrap() > 1000, "{m}");
+    // With speculative decoding the answers are the same, with drafts from earlier answers too.
+    let spec = Serve::start(&["--no-proposer", "--speculative", "--prefix-cache", "0"]);
+    let c = spec.client(None);
+    for _ in 0..2 {
+        let answers = served(&c, &TASKS[..2]);
+        assert!(answers
+            .iter()
+            .all(|p| p["timings"]["prefix_cached"] == false));
+        assert_same(&answers, &local);
+    }
 }
 
 fn rss_kib(pid: u32) -> u64 {

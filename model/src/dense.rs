@@ -52,6 +52,12 @@ impl Dense {
     pub(crate) fn weight(&self) -> &Tensor {
         self.0.weight()
     }
+
+    /// Bytes of the weight and bias.
+    pub(crate) fn bytes(&self) -> usize {
+        let size = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
+        size(self.0.weight()) + self.0.bias().map_or(0, size)
+    }
 }
 
 impl Module for Dense {

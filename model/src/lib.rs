@@ -27,7 +27,9 @@ pub use autograd::AutogradScope;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
 pub use dense::{bf16_kernels, Bf16Kernels};
 pub use error::{ModelError, Result};
-pub use generation::{Generation, GenerationConfig, Sampling, StopReason};
+pub use generation::{
+    DraftStats, Generation, GenerationConfig, NgramDraft, Prefix, Sampling, StopReason,
+};
 pub use molmo::{Config, EncodedImage, ImageInputs, KvCache, Molmo, VisionConfig, MID_CONFIG};
 pub use quantized::{DecoderWeights, Quantization, WeightFormat};
 

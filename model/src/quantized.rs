@@ -192,6 +192,19 @@ impl Proj {
     }
 
     /// The quantized matrix and its full tensor name, if this projection is quantized.
+    /// Bytes one product reads: the weight in its stored form (blocks or dense) and the bias.
+    pub(crate) fn weight_bytes(&self) -> usize {
+        match self {
+            Proj::Dense { dense, .. } => dense.bytes(),
+            Proj::Quantized { w, bias, .. } => {
+                w.storage_size_in_bytes()
+                    + bias
+                        .as_ref()
+                        .map_or(0, |b| b.elem_count() * b.dtype().size_in_bytes())
+            }
+        }
+    }
+
     pub(crate) fn qtensor(&self) -> Option<(&str, &Arc<QTensor>)> {
         match self {
             Proj::Quantized { name, w, .. } => Some((name, w)),

@@ -314,3 +314,159 @@ fn several_prompts_share_one_encoding() {
         model.generate(&other, Some(&encoded), &cfg).unwrap().tokens
     );
 }
+
+/// Prefix reuse: the image prompt answered from a prefix holding BOS and the image block (the
+/// suffix run as its own pass) gives the reference's greedy tokens and its last-position logits
+/// within the parity tolerance; several prompts share their common start (image block and
+/// text) and answer as separate runs do; a prefix that ends inside the image is refused.
+#[test]
+fn prompts_answered_from_a_shared_prefix_equal_the_reference_and_separate_runs() {
+    let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
+    let model = load_model();
+    let encoded = model
+        .encode_image(&image.to_device(model.device()).unwrap())
+        .unwrap();
+    let last_image = encoded.positions[0].iter().max().copied().unwrap() as usize + 1;
+    let want = u32s(&refs["greedy_new_tokens"]);
+    let cfg = GenerationConfig {
+        max_new_tokens: want.len(),
+        stop_tokens: vec![],
+        record_logits: true,
+        ..Default::default()
+    };
+    let no = || false;
+
+    // The image block alone, then the user turn.
+    let prefix = model
+        .prefix(&ids[..last_image + 1], Some(&encoded))
+        .unwrap();
+    assert_eq!(prefix.tokens(), &ids[..last_image + 1]);
+    assert!(prefix.bytes() > 0);
+    let after = model
+        .generate_after(&prefix, &ids[last_image + 1..], &cfg, &no)
+        .unwrap();
+    assert_eq!(after.tokens, want);
+    let positions = i64s(&refs["logits_positions"]);
+    let k = positions
+        .iter()
+        .position(|&p| p as usize == ids.len() - 1)
+        .expect("the reference keeps the last position's logits");
+    assert_close(
+        "first-token logits after a prefix",
+        &after.logits[0],
+        &f32s(&refs["logits_at_positions"].i(k).unwrap()),
+        TOL,
+    );
+    // And every step's logits agree with the one-pass run's.
+    let plain = model.generate(&ids, Some(&encoded), &cfg).unwrap();
+    assert_eq!(plain.tokens, after.tokens);
+    for (i, (a, b)) in after.logits.iter().zip(&plain.logits).enumerate() {
+        assert_close(&format!("step {i} logits"), a, b, TOL);
+    }
+
+    // The whole prompt as the prefix: an empty suffix answers from its last position.
+    let whole = model.prefix(&ids, Some(&encoded)).unwrap();
+    let from_whole = model.generate_after(&whole, &[], &cfg, &no).unwrap();
+    assert_eq!(from_whole.tokens, want);
+
+    // Two or three prompts: one prefix (image block and the shared text), each as alone.
+    let mut other = ids.clone();
+    other.truncate(ids.len() - 3);
+    other.extend([21388, 25]);
+    let prompts = vec![ids.clone(), other.clone(), ids.clone()];
+    let many = model.generate_many(&prompts, Some(&encoded), &cfg).unwrap();
+    assert_eq!(many[0].tokens, want);
+    assert_eq!(many[2].tokens, want);
+    let alone = model.generate(&other, Some(&encoded), &cfg).unwrap();
+    assert_eq!(many[1].tokens, alone.tokens);
+    for (i, (a, b)) in many[1].logits.iter().zip(&alone.logits).enumerate() {
+        assert_close(&format!("other prompt step {i}"), a, b, TOL);
+    }
+    // Suffixes of one prefix share their common start the same way.
+    let suffixes: Vec<Vec<u32>> = prompts
+        .iter()
+        .map(|p| p[last_image + 1..].to_vec())
+        .collect();
+    let after_many = model
+        .generate_many_after(&prefix, &suffixes, &cfg, &no)
+        .unwrap();
+    for (a, b) in after_many.iter().zip(&many) {
+        assert_eq!(a.tokens, b.tokens);
+    }
+
+    // A prefix cut inside the image block cannot hold the image.
+    let err = model
+        .prefix(&ids[..last_image - 1], Some(&encoded))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("image"), "{err}");
+    let err = model
+        .extend(&prefix, &ids[last_image + 1..], Some(&encoded))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("prefix"), "{err}");
+}
+
+/// Speculative decoding with n-gram drafts gives the reference's greedy tokens whether the
+/// drafts are right (a corpus holding the answer), wrong (a corpus of other tokens) or come from
+/// the prompt alone, with every step's logits as plain decoding's; right drafts take fewer
+/// passes. A draft cut back by the cache (a rejected token) leaves no trace in later steps.
+#[test]
+fn speculative_decoding_gives_the_greedy_tokens_in_fewer_passes() {
+    use graspmolmo_model::NgramDraft;
+    use std::sync::Arc;
+    let TinyImagePrompt { ids, image, refs } = tiny_image_prompt();
+    let model = load_model();
+    let encoded = model
+        .encode_image(&image.to_device(model.device()).unwrap())
+        .unwrap();
+    let want = u32s(&refs["greedy_new_tokens"]);
+    let n = want.len();
+    assert!(n >= 4, "{want:?}");
+    let plain_cfg = GenerationConfig {
+        max_new_tokens: n,
+        stop_tokens: vec![],
+        record_logits: true,
+        ..Default::default()
+    };
+    let plain = model.generate(&ids, Some(&encoded), &plain_cfg).unwrap();
+    assert_eq!(plain.tokens, want);
+    assert_eq!(plain.draft, None);
+    // Right for a while, then wrong: the answer's first half, then other tokens.
+    let mut half_right = want[..n / 2].to_vec();
+    half_right.extend(want[n / 2..].iter().map(|t| t + 1));
+    let wrong: Vec<u32> = want.iter().map(|t| t + 7).collect();
+    for (what, corpus) in [
+        ("the answer", vec![want.clone()]),
+        ("half the answer", vec![half_right]),
+        ("other tokens", vec![wrong]),
+        ("the prompt only", vec![]),
+    ] {
+        let cfg = GenerationConfig {
+            draft: Some(NgramDraft {
+                corpus: Arc::new(corpus),
+                ..Default::default()
+            }),
+            ..plain_cfg.clone()
+        };
+        let spec = model.generate(&ids, Some(&encoded), &cfg).unwrap();
+        assert_eq!(spec.tokens, want, "{what}");
+        for (i, (a, b)) in spec.logits.iter().zip(&plain.logits).enumerate() {
+            assert_close(&format!("{what}: step {i} logits"), a, b, TOL);
+        }
+        let stats = spec.draft.expect("draft statistics");
+        assert!(stats.accepted <= stats.drafted, "{what}: {stats:?}");
+        assert!(stats.passes + stats.accepted >= n - 1, "{what}: {stats:?}");
+        if what == "the answer" {
+            // Every draft right: each pass gives its 8 drafted tokens and the model's next.
+            assert_eq!(stats.accepted, stats.drafted, "{what}: {stats:?}");
+            assert_eq!(stats.passes, (n - 1).div_ceil(9), "{what}: {stats:?}");
+        }
+        // And from a prefix, the same.
+        let prefix = model.prefix(&ids[..ids.len() - 2], Some(&encoded)).unwrap();
+        let after = model
+            .generate_after(&prefix, &ids[ids.len() - 2..], &cfg, &|| false)
+            .unwrap();
+        assert_eq!(after.tokens, want, "{what}, after a prefix");
+    }
+}

@@ -27,6 +27,41 @@ pub fn synthetic_model(
     )?)
 }
 
+/// The machine's sustained read bandwidth in bytes per second: `threads` threads each summing
+/// its part of a `bytes`-long buffer (far above the last-level cache), the best of `passes`
+/// after one that faults the pages in. What decode's weights stream against (the roofline).
+pub fn read_bandwidth(bytes: usize, threads: usize, passes: usize) -> f64 {
+    let words: Vec<u64> = (0..bytes / 8).map(|i| i as u64).collect();
+    let threads = threads.max(1);
+    let part = words.len().div_ceil(threads).max(8);
+    let mut best = 0f64;
+    for pass in 0..=passes {
+        let t = Instant::now();
+        std::thread::scope(|s| {
+            for chunk in words.chunks(part) {
+                s.spawn(move || {
+                    // Eight independent sums: the loop vectorizes and keeps loads in flight.
+                    let mut acc = [0u64; 8];
+                    let blocks = chunk.chunks_exact(8);
+                    let rest = blocks.remainder();
+                    for b in blocks {
+                        for (a, w) in acc.iter_mut().zip(b) {
+                            *a = a.wrapping_add(*w);
+                        }
+                    }
+                    let tail = rest.iter().fold(0u64, |a, w| a.wrapping_add(*w));
+                    std::hint::black_box(acc.iter().fold(tail, |a, w| a.wrapping_add(*w)));
+                });
+            }
+        });
+        let secs = t.elapsed().as_secs_f64();
+        if pass > 0 {
+            best = best.max((words.len() * 8) as f64 / secs);
+        }
+    }
+    best
+}
+
 pub fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -54,19 +89,35 @@ pub struct ModelBench {
     pub prefill_s: Vec<f64>,
     pub first_token_s: Vec<f64>,
     pub decode_tokens_per_s: Vec<f64>,
+    /// The decoder over BOS and the image block alone (the prefix every task on a frame shares).
+    pub prefix_s: Vec<f64>,
+    /// Another task on the same frame, from its prompt text to its first token, the prefix
+    /// reused (tokenizing the user turn, the decoder over it, argmax).
+    pub next_task_first_token_s: Vec<f64>,
     pub load_s: f64,
     pub peak_rss_bytes: Option<u64>,
+    /// Bytes one decode step reads: the decoder's weights in their stored form and the KV
+    /// cache at the first decoded position.
+    pub decode_bytes_per_token: u64,
+    /// The machine's read bandwidth measured before the model was built ([`read_bandwidth`]),
+    /// when the caller measured it.
+    pub bandwidth_bytes_per_s: Option<f64>,
+    /// Decode's bytes per second (bytes per token x median tokens/s) as a share of it.
+    pub decode_roofline_fraction: Option<f64>,
     /// The kernels bf16 products took (`candle` or `onednn`).
     pub bf16_kernels: graspmolmo_model::Bf16Kernels,
 }
 
 /// Preprocessing, vision encoding, prefill (decoder over the prompt with the image features
-/// added) and cached decoding of `new_tokens` greedy tokens, `runs` times.
+/// added) and cached decoding of `new_tokens` greedy tokens, `runs` times; then the prefix of
+/// the frame (BOS and the image block) and `next_prompt` answered from it to its first token.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_model(
     model: &Molmo,
     processor: &Processor,
     image: &RgbImage,
     prompt: &str,
+    next_prompt: &str,
     new_tokens: usize,
     runs: usize,
     load_s: f64,
@@ -80,8 +131,13 @@ pub fn bench_model(
         prefill_s: vec![],
         first_token_s: vec![],
         decode_tokens_per_s: vec![],
+        prefix_s: vec![],
+        next_task_first_token_s: vec![],
         load_s,
         peak_rss_bytes: None,
+        decode_bytes_per_token: model.decode_weight_bytes() as u64,
+        bandwidth_bytes_per_s: None,
+        decode_roofline_fraction: None,
         bf16_kernels: graspmolmo_model::bf16_kernels(),
     };
     for run in 0..runs {
@@ -103,6 +159,7 @@ pub fn bench_model(
         let mut next = graspmolmo_model::generation::argmax(&logits.squeeze(0)?.to_vec1::<f32>()?);
         out.prefill_s.push(t.elapsed().as_secs_f64());
         out.first_token_s.push(start.elapsed().as_secs_f64());
+        out.decode_bytes_per_token = (model.decode_weight_bytes() + cache.bytes()) as u64;
         let t = Instant::now();
         for _ in 0..new_tokens {
             let logits = model.forward(&[vec![next]], None, &mut cache)?;
@@ -110,16 +167,40 @@ pub fn bench_model(
         }
         out.decode_tokens_per_s
             .push(new_tokens as f64 / t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let n = prepared.image_prefix_len(&processor.tokenizer.special());
+        let prefix = model.prefix(&prepared.input_ids[..n], Some(&encoded))?;
+        out.prefix_s.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let suffix = processor.user_turn(next_prompt)?;
+        let one = graspmolmo_model::GenerationConfig {
+            max_new_tokens: 1,
+            ..Default::default()
+        };
+        std::hint::black_box(model.generate_after(&prefix, &suffix, &one, &|| false)?);
+        out.next_task_first_token_s.push(t.elapsed().as_secs_f64());
         tracing::info!(
             run,
             vision = out.vision_s[run],
             prefill = out.prefill_s[run],
             first_token = out.first_token_s[run],
+            next_task_first_token = out.next_task_first_token_s[run],
             "bench run"
         );
     }
     out.peak_rss_bytes = graspmolmo_model::peak_rss_bytes();
     Ok(out)
+}
+
+impl ModelBench {
+    /// Puts decode beside the measured bandwidth: the roofline's share it reaches.
+    pub fn with_bandwidth(mut self, bytes_per_s: f64) -> Self {
+        self.bandwidth_bytes_per_s = Some(bytes_per_s);
+        let tokens_per_s = median(&self.decode_tokens_per_s);
+        self.decode_roofline_fraction = (bytes_per_s > 0.0 && tokens_per_s.is_finite())
+            .then(|| self.decode_bytes_per_token as f64 * tokens_per_s / bytes_per_s);
+        self
+    }
 }
 
 /// Preprocessing throughput of one image (images/s), `runs` timed repetitions after a warm-up.

@@ -1,8 +1,11 @@
 //! `GraspPredictor`: GraspMolmo's `pred_grasp` as a library. Load once; then for an RGB frame,
 //! its camera-frame cloud and intrinsics, one or several tasks and candidate grasps, generate the
 //! answer, parse the grasp description and point, and match the point to a candidate. Several
-//! tasks about one frame share one vision encoding.
+//! tasks about one frame share one vision encoding and one decoder run over BOS and the image
+//! block (a prefix); a frame asked about again finds both in the prefix cache (`prefix_cache`).
 
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
@@ -17,6 +20,7 @@ use graspmolmo_weights::hub::{resolve, ModelSource};
 use crate::matcher::{
     check_candidates, match_indexed, CandidateMatch, CloudIndex, MatchOptions, MatchWarning,
 };
+use crate::prefix_cache::{FramePrefix, PrefixCache};
 use crate::proposer::{ContactGraspNetProposer, ProposalRun, ProposeOptions, ProposerScene};
 use crate::{InferError, MolmoRunner, PointOut, Result};
 
@@ -139,6 +143,14 @@ pub struct Timings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub propose_ms: Option<f64>,
     pub vision_ms: f64,
+    /// The decoder over BOS and the image block, which every task of a frame shares (the same
+    /// value in each); 0 with `vision_ms` when the frame's prefix came from the cache.
+    #[serde(default)]
+    pub prefix_ms: f64,
+    /// Whether the frame's vision encoding and prefix came from the predictor's prefix cache.
+    #[serde(default)]
+    pub prefix_cached: bool,
+    /// The decoder over this task's own prompt text, after the prefix.
     pub prefill_ms: f64,
     pub decode_ms: f64,
     pub match_ms: f64,
@@ -192,12 +204,20 @@ impl Prediction {
     }
 }
 
-/// A loaded GraspMolmo model with its processor and the prediction settings.
+/// A loaded GraspMolmo model with its processor, the prediction settings and the prefix
+/// cache of the frames it was asked about.
 #[derive(Debug)]
 pub struct GraspPredictor {
     pub runner: MolmoRunner,
     pub options: PredictOptions,
+    pub prefixes: PrefixCache,
+    /// The latest answers (token ids), drafts of speculative decoding are looked up in when
+    /// `options.generation.draft` is set (GraspMolmo's answers repeat their phrasing).
+    answers: Mutex<VecDeque<Vec<u32>>>,
 }
+
+/// Answers kept as speculative decoding's corpus.
+const REMEMBERED_ANSWERS: usize = 32;
 
 /// One frame: colour, its camera-frame cloud and the intrinsics of both.
 #[derive(Debug, Clone, Copy)]
@@ -236,7 +256,59 @@ impl GraspPredictor {
         Ok(Self {
             runner: MolmoRunner::from_dir(&dir, format, device)?,
             options,
+            prefixes: PrefixCache::default(),
+            answers: Mutex::new(VecDeque::new()),
         })
+    }
+
+    /// `generation` with the latest answers added to its draft's corpus (when it drafts).
+    fn with_answers(&self, generation: &GenerationConfig) -> GenerationConfig {
+        let mut g = generation.clone();
+        if let Some(d) = &mut g.draft {
+            let answers = self.answers.lock().unwrap_or_else(|e| e.into_inner());
+            if !answers.is_empty() {
+                let mut corpus = (*d.corpus).clone();
+                corpus.extend(answers.iter().cloned());
+                d.corpus = Arc::new(corpus);
+            }
+        }
+        g
+    }
+
+    fn remember(&self, tokens: &[u32]) {
+        let mut answers = self.answers.lock().unwrap_or_else(|e| e.into_inner());
+        if answers.len() == REMEMBERED_ANSWERS {
+            answers.pop_front();
+        }
+        answers.push_back(tokens.to_vec());
+    }
+
+    /// The same predictor with a prefix cache of at most `bytes` (0 keeps no frame).
+    pub fn with_prefix_cache(mut self, bytes: usize) -> Self {
+        self.prefixes = PrefixCache::new(bytes);
+        self
+    }
+
+    /// The frame's prefix from the cache, or encoded and run now (and kept); with whether it
+    /// was cached, and the vision and prefix times.
+    fn frame_prefix(&self, rgb: &RgbImage) -> Result<(Arc<FramePrefix>, bool, f64, f64)> {
+        let key = PrefixCache::key(rgb);
+        if let Some(hit) = self.prefixes.get(&key) {
+            return Ok((hit, true, 0.0, 0.0));
+        }
+        let t = Instant::now();
+        let (prepared, encoded) = self.runner.encode(rgb)?;
+        let vision_ms = ms(t.elapsed());
+        let prefix = self.runner.image_prefix(&prepared, &encoded)?;
+        let prefix_ms = ms(prefix.prefill());
+        let value = self.prefixes.insert(
+            key,
+            FramePrefix {
+                prefix,
+                image_size: prepared.image_size,
+            },
+        );
+        Ok((value, false, vision_ms, prefix_ms))
     }
 
     /// One task about one frame.
@@ -300,18 +372,22 @@ impl GraspPredictor {
         if cancelled() {
             return Err(graspmolmo_model::ModelError::Cancelled { tokens: 0 }.into());
         }
-        let t_vision = Instant::now();
-        let (prepared, encoded) = self.runner.encode(frame.rgb)?;
-        let vision_ms = ms(t_vision.elapsed());
+        let (frame_prefix, prefix_cached, vision_ms, prefix_ms) = self.frame_prefix(frame.rgb)?;
         let prompts: Vec<String> = tasks.iter().map(|t| options.template.render(t)).collect();
         let prompt_refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
-        let outputs = self.runner.generate_many_until(
-            &prepared,
-            &encoded,
+        let generation = self.with_answers(&options.generation);
+        let outputs = self.runner.generate_after_until(
+            &frame_prefix.prefix,
+            frame_prefix.image_size,
             &prompt_refs,
-            &options.generation,
+            &generation,
             cancelled,
         )?;
+        if generation.draft.is_some() {
+            for out in &outputs {
+                self.remember(&out.token_ids);
+            }
+        }
         let (w, h) = (frame.rgb.width, frame.rgb.height);
         tasks
             .iter()
@@ -359,6 +435,8 @@ impl GraspPredictor {
                     queue_ms: None,
                     propose_ms: None,
                     vision_ms,
+                    prefix_ms,
+                    prefix_cached,
                     prefill_ms: ms(out.prefill),
                     decode_ms: ms(out.decode),
                     // The cloud index is built once per frame; each task is charged for it.

@@ -6,7 +6,7 @@ use std::time::Duration;
 use candle_core::Device;
 use graspmolmo_core::points::parse_points;
 use graspmolmo_core::{MolmoInputs, Processor, RgbImage};
-use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, WeightFormat};
+use graspmolmo_model::{EncodedImage, GenerationConfig, Molmo, Prefix, WeightFormat};
 
 use crate::{inputs, Result};
 
@@ -114,6 +114,35 @@ impl MolmoRunner {
             .generate_many_until(&ids, Some(encoded), cfg, cancelled)?;
         gens.into_iter()
             .map(|g| self.output(g, Some(prepared.image_size)))
+            .collect()
+    }
+
+    /// The decoder's run over BOS and the image block of `prepared`, with which every prompt
+    /// about this image starts: answer prompts from it with [`Self::generate_after_until`].
+    pub fn image_prefix(&self, prepared: &MolmoInputs, encoded: &EncodedImage) -> Result<Prefix> {
+        let n = prepared.image_prefix_len(&self.processor.tokenizer.special());
+        Ok(self.model.prefix(&prepared.input_ids[..n], Some(encoded))?)
+    }
+
+    /// Prompts about the image of `prefix` (of `image_size` pixels), each answered from a fork
+    /// of its cache (their common text run once more): what [`Self::generate_many_until`] answers.
+    pub fn generate_after_until(
+        &self,
+        prefix: &Prefix,
+        image_size: (usize, usize),
+        prompts: &[&str],
+        cfg: &GenerationConfig,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Vec<GenerateOutput>> {
+        let suffixes = prompts
+            .iter()
+            .map(|p| self.processor.user_turn(p))
+            .collect::<graspmolmo_core::Result<Vec<_>>>()?;
+        let gens = self
+            .model
+            .generate_many_after(prefix, &suffixes, cfg, cancelled)?;
+        gens.into_iter()
+            .map(|g| self.output(g, Some(image_size)))
             .collect()
     }
 

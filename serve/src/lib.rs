@@ -54,6 +54,10 @@ pub struct ServeConfig {
     pub limits: connections::Limits,
     /// Contact-GraspNet weights, for `/v1/propose` and `"propose": true`.
     pub proposer_checkpoint: Option<PathBuf>,
+    /// Bytes of frames' decoder prefixes kept for their next requests (0: none kept).
+    pub prefix_cache_bytes: usize,
+    /// Speculative decoding for every request (the same answers; docs/models.md).
+    pub speculative: bool,
 }
 
 /// Errors that stop a server.
@@ -696,6 +700,8 @@ impl Server {
             dtype: cfg.dtype,
             device: cfg.device.clone(),
             proposer_checkpoint: cfg.proposer_checkpoint.clone(),
+            prefix_cache_bytes: cfg.prefix_cache_bytes,
+            speculative: cfg.speculative,
         };
         let ready_state = state.clone();
         let worker = std::thread::Builder::new()

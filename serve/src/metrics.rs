@@ -29,6 +29,11 @@ pub struct StageLabels {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct OutcomeLabels {
+    pub outcome: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct ReasonLabels {
     pub reason: String,
 }
@@ -50,6 +55,8 @@ pub struct Metrics {
     pub dropped: Family<ReasonLabels, Counter>,
     pub connections: Gauge,
     pub connections_closed: Family<ReasonLabels, Counter>,
+    pub prefix_lookups: Family<OutcomeLabels, Counter>,
+    pub prefix_cache_bytes: Gauge,
     /// Running mean of the worker's time per job (microseconds), for `Retry-After`.
     service_us: AtomicU64,
 }
@@ -72,7 +79,7 @@ impl Default for Metrics {
         let stages: Histograms<StageLabels> = Family::new_with_constructor(seconds_buckets);
         registry.register(
             "graspmolmo_stage_duration_seconds",
-            "Time per stage of the work: queue, vision, prefill, decode, match, propose",
+            "Time per stage of the work: queue, vision and prefix (a frame not in the prefix cache), prefill (each task's own prompt), decode, match, propose",
             stages.clone(),
         );
         let queue_depth = Gauge::default();
@@ -99,8 +106,22 @@ impl Default for Metrics {
             "Connections the server closed, by reason: header_timeout (no complete request head within --header-timeout, idle keep-alive included), evicted (the longest idle, to make room), refused (503: no room)",
             connections_closed.clone(),
         );
+        let prefix_lookups = Family::<OutcomeLabels, Counter>::default();
+        registry.register(
+            "graspmolmo_prefix_cache_lookups",
+            "Frames of predict requests looked up in the prefix cache (BOS and the image block run through the decoder), by outcome: hit (no vision encoding or prefix run), miss",
+            prefix_lookups.clone(),
+        );
+        let prefix_cache_bytes = Gauge::default();
+        registry.register(
+            "graspmolmo_prefix_cache_bytes",
+            "Bytes of frames' prefixes held (at most --prefix-cache)",
+            prefix_cache_bytes.clone(),
+        );
         Self {
             registry,
+            prefix_lookups,
+            prefix_cache_bytes,
             requests,
             latency,
             stages,
@@ -126,6 +147,17 @@ impl Metrics {
                 endpoint: endpoint.to_string(),
             })
             .observe(took.as_secs_f64());
+    }
+
+    /// A predict request's frame looked up in the prefix cache, and what the cache holds after.
+    pub fn prefix_cache(&self, hit: bool, bytes: usize) {
+        self.prefix_lookups
+            .get_or_create(&OutcomeLabels {
+                outcome: if hit { "hit" } else { "miss" }.to_string(),
+            })
+            .inc();
+        self.prefix_cache_bytes
+            .set(i64::try_from(bytes).unwrap_or(i64::MAX));
     }
 
     pub fn stage(&self, stage: &str, ms: f64) {

@@ -61,6 +61,9 @@ pub struct WorkerSetup {
     pub dtype: WeightFormat,
     pub device: Device,
     pub proposer_checkpoint: Option<std::path::PathBuf>,
+    pub prefix_cache_bytes: usize,
+    /// Speculative decoding (n-gram drafts from the prompt and the latest answers).
+    pub speculative: bool,
 }
 
 /// Facts about the loaded model for `GET /v1/model`.
@@ -137,12 +140,17 @@ type Loaded = (GraspPredictor, Option<ContactGraspNetProposer>, ModelInfo);
 fn load(setup: &WorkerSetup) -> Result<Loaded, InferError> {
     let dir = graspmolmo_weights::hub::resolve(&setup.model)?;
     let t = Instant::now();
+    let mut options = PredictOptions::default();
+    if setup.speculative {
+        options.generation.draft = Some(Default::default());
+    }
     let predictor = GraspPredictor::load(
         &ModelSource::Dir(dir.clone()),
         setup.dtype,
         &setup.device,
-        PredictOptions::default(),
-    )?;
+        options,
+    )?
+    .with_prefix_cache(setup.prefix_cache_bytes);
     let parameters = graspmolmo_model::loading::expected_tensors(predictor.runner.model.config())?
         .iter()
         .map(|s| s.numel())
@@ -223,11 +231,13 @@ fn predict(
     if let Some(t) = propose_ms {
         metrics.stage("propose", t);
     }
-    let options = PredictOptions::with(
+    let mut options = PredictOptions::with(
         req.template.clone(),
         req.max_new_tokens,
         req.max_fallback_distance,
     );
+    // The server's decoding choice (speculative drafts or not) holds for every request.
+    options.generation.draft = predictor.options.generation.draft.clone();
     let tasks: Vec<&str> = req.tasks.iter().map(String::as_str).collect();
     let set_refs: Vec<&[graspmolmo_core::CameraFromGrasp]> =
         sets.iter().map(Vec::as_slice).collect();
@@ -243,7 +253,14 @@ fn predict(
         cancelled,
     )?;
     if let Some(first) = preds.first() {
-        metrics.stage("vision", first.timings.vision_ms);
+        metrics.prefix_cache(
+            first.timings.prefix_cached,
+            predictor.prefixes.stats().bytes,
+        );
+        if !first.timings.prefix_cached {
+            metrics.stage("vision", first.timings.vision_ms);
+            metrics.stage("prefix", first.timings.prefix_ms);
+        }
     }
     for p in &mut preds {
         p.timings.queue_ms = Some(queue_ms);

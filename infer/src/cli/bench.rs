@@ -47,6 +47,13 @@ pub enum BenchCommand {
             default_value = "Point to the grasp that would accomplish the following task: pour me some tea"
         )]
         prompt: String,
+        /// A second task on the same frame, answered from the first one's prefix (BOS and the
+        /// image block): its time to first token beside the first task's.
+        #[arg(
+            long,
+            default_value = "Point to the grasp that would accomplish the following task: open the bottle"
+        )]
+        next_prompt: String,
         /// A config.json to use instead of the built-in mid-size one.
         #[arg(long)]
         config: Option<PathBuf>,
@@ -97,6 +104,38 @@ pub enum BenchCommand {
         /// Measure an existing PRISM folder in this process (what each size runs).
         #[arg(long, hide = true)]
         read: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Greedy decoding with and without n-gram speculative drafts on a model folder: tokens/s,
+    /// the drafts' acceptance, and a check that both give the same tokens (exit 1 if not).
+    Speculative {
+        /// Model directory (a trained model, or the pointer fixture).
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        image: PathBuf,
+        /// One or more prompts (repeat the flag); each is answered in turn.
+        #[arg(
+            long,
+            default_value = "Point to the grasp that would accomplish the following task: pour me some tea"
+        )]
+        prompt: Vec<String>,
+        /// A text file of earlier answers or descriptions, one per line, drafts are looked up in
+        /// (beside the prompt and the answer so far).
+        #[arg(long)]
+        draft_corpus: Option<PathBuf>,
+        /// Answers of each run added to the corpus for the next (as a service's earlier answers).
+        #[arg(long)]
+        learn: bool,
+        #[arg(long, default_value_t = 8)]
+        max_draft: usize,
+        #[arg(long, default_value_t = 256)]
+        max_new_tokens: usize,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
         #[arg(long)]
         json: bool,
     },
@@ -190,6 +229,7 @@ impl BenchCommand {
                 tokenizer,
                 image,
                 prompt,
+                next_prompt,
                 config,
                 new_tokens,
                 runs,
@@ -199,6 +239,7 @@ impl BenchCommand {
                 &tokenizer,
                 &image,
                 &prompt,
+                &next_prompt,
                 config.as_deref(),
                 new_tokens,
                 runs,
@@ -211,6 +252,29 @@ impl BenchCommand {
                 dtype,
                 out,
             } => write_model(&tokenizer, config.as_deref(), dtype, &out),
+            BenchCommand::Speculative {
+                model,
+                image,
+                prompt,
+                draft_corpus,
+                learn,
+                max_draft,
+                max_new_tokens,
+                runs,
+                dtype,
+                json,
+            } => bench_speculative(&SpeculativeArgs {
+                model,
+                image,
+                prompts: prompt,
+                draft_corpus,
+                learn,
+                max_draft,
+                max_new_tokens,
+                runs: runs.max(1),
+                dtype,
+                json,
+            }),
             BenchCommand::Data {
                 scenes,
                 views,
@@ -250,6 +314,7 @@ fn bench_model(
     tokenizer: &Path,
     image: &Path,
     prompt: &str,
+    next_prompt: &str,
     config: Option<&Path>,
     new_tokens: usize,
     runs: usize,
@@ -263,6 +328,8 @@ fn bench_model(
         None => Config::from_json(graspmolmo_model::MID_CONFIG).map_err(InferError::from)?,
     };
     let device = graspmolmo_model::default_device();
+    // The roofline first, before the model takes the memory (512 MiB, far above any cache).
+    let bandwidth = bench::read_bandwidth(512 << 20, candle_core::utils::get_num_threads(), 5);
     let t = Instant::now();
     let model = bench::synthetic_model(&cfg, dtype, &device)?;
     let load_s = t.elapsed().as_secs_f64();
@@ -271,10 +338,12 @@ fn bench_model(
         &processor,
         &img,
         prompt,
+        next_prompt,
         new_tokens,
         runs.max(1),
         load_s,
-    )?;
+    )?
+    .with_bandwidth(bandwidth);
     if json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -300,9 +369,21 @@ fn bench_model(
                 "image to first token (preprocess + vision + prefill)",
                 &r.first_token_s,
             ),
+            (
+                "decoder over BOS and the image block (the frame's prefix)",
+                &r.prefix_s,
+            ),
+            (
+                "next task on the frame to first token (prefix reused)",
+                &r.next_task_first_token_s,
+            ),
         ] {
             println!("| {stage} | {:.3} s | {} |", bench::median(v), fmt(v));
         }
+        println!(
+            "| next task / first task, to first token | {:.1}% | |",
+            100.0 * bench::median(&r.next_task_first_token_s) / bench::median(&r.first_token_s)
+        );
         println!(
             "| decode ({} tokens) | {:.2} tokens/s ({:.1} ms/token) | {} |",
             r.new_tokens,
@@ -310,9 +391,137 @@ fn bench_model(
             1000.0 / bench::median(&r.decode_tokens_per_s),
             fmt(&r.decode_tokens_per_s)
         );
+        if let Some(f) = r.decode_roofline_fraction {
+            let gb = |b: f64| b / 1e9;
+            let tokens_per_s = bench::median(&r.decode_tokens_per_s);
+            println!(
+                "| decode against the memory roofline | {:.0}% ({:.2} GB/token x {:.2} tokens/s = {:.1} GB/s of {:.1} GB/s measured) | |",
+                100.0 * f,
+                gb(r.decode_bytes_per_token as f64),
+                tokens_per_s,
+                gb(r.decode_bytes_per_token as f64 * tokens_per_s),
+                gb(r.bandwidth_bytes_per_s.unwrap_or(0.0)),
+            );
+        }
         if let Some(b) = r.peak_rss_bytes {
             println!("| peak RSS | {:.2} GiB | |", b as f64 / (1u64 << 30) as f64);
         }
+    }
+    Ok(0)
+}
+
+struct SpeculativeArgs {
+    model: PathBuf,
+    image: PathBuf,
+    prompts: Vec<String>,
+    draft_corpus: Option<PathBuf>,
+    learn: bool,
+    max_draft: usize,
+    max_new_tokens: usize,
+    runs: usize,
+    dtype: DtypeArg,
+    json: bool,
+}
+
+/// `bench speculative`: each prompt answered plainly and with drafts, `runs` times each
+/// (decode time only: the image is encoded and the prompt run once per answer either way).
+fn bench_speculative(a: &SpeculativeArgs) -> anyhow::Result<u8> {
+    use graspmolmo_model::{GenerationConfig, NgramDraft};
+    let device = graspmolmo_model::default_device();
+    let runner = graspmolmo_infer::MolmoRunner::from_dir(&a.model, a.dtype, &device)?;
+    let img = open_image(&a.image)?;
+    let (prepared, encoded) = runner.encode(&img)?;
+    let tokenize =
+        |text: &str| -> anyhow::Result<Vec<u32>> { Ok(runner.processor.tokenizer.encode(text)?) };
+    let mut corpus: Vec<Vec<u32>> = match &a.draft_corpus {
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("reading the draft corpus {}", p.display()))?
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(tokenize)
+            .collect::<anyhow::Result<_>>()?,
+        None => Vec::new(),
+    };
+    let plain = GenerationConfig {
+        max_new_tokens: a.max_new_tokens,
+        ..Default::default()
+    };
+    let (mut plain_s, mut draft_s, mut tokens) = (0f64, 0f64, 0usize);
+    let (mut drafted, mut accepted, mut passes, mut plain_passes) =
+        (0usize, 0usize, 0usize, 0usize);
+    let mut rows = Vec::new();
+    for run in 0..a.runs {
+        for prompt in &a.prompts {
+            let ids = runner.processor.with_prompt(&prepared, prompt)?;
+            let p = runner.model.generate(&ids, Some(&encoded), &plain)?;
+            let cfg = GenerationConfig {
+                draft: Some(NgramDraft {
+                    max_draft: a.max_draft,
+                    corpus: std::sync::Arc::new(corpus.clone()),
+                    ..Default::default()
+                }),
+                ..plain.clone()
+            };
+            let d = runner.model.generate(&ids, Some(&encoded), &cfg)?;
+            if d.tokens != p.tokens {
+                anyhow::bail!(
+                    "speculative decoding changed the answer to {prompt:?} (run {run}): {:?} against {:?}",
+                    d.tokens,
+                    p.tokens
+                );
+            }
+            let stats = d.draft.unwrap_or_default();
+            plain_s += p.decode.as_secs_f64();
+            draft_s += d.decode.as_secs_f64();
+            tokens += p.tokens.len();
+            drafted += stats.drafted;
+            accepted += stats.accepted;
+            passes += stats.passes;
+            plain_passes += p.tokens.len().saturating_sub(1);
+            rows.push(serde_json::json!({
+                "run": run, "prompt": prompt, "tokens": p.tokens.len(),
+                "plain_decode_s": p.decode.as_secs_f64(), "speculative_decode_s": d.decode.as_secs_f64(),
+                "drafted": stats.drafted, "accepted": stats.accepted, "passes": stats.passes,
+            }));
+            if a.learn {
+                corpus.push(p.tokens.clone());
+            }
+        }
+    }
+    // Tokens after the first, which the prompt's pass gives either way.
+    let decoded = tokens.saturating_sub(a.runs * a.prompts.len()) as f64;
+    let summary = serde_json::json!({
+        "answers": rows.len(),
+        "tokens": tokens,
+        "plain_tokens_per_s": decoded / plain_s,
+        "speculative_tokens_per_s": decoded / draft_s,
+        "speedup": plain_s / draft_s,
+        "drafted": drafted,
+        "accepted": accepted,
+        "acceptance": accepted as f64 / drafted.max(1) as f64,
+        "passes": passes,
+        "plain_passes": plain_passes,
+        "identical_tokens": true,
+        "rows": rows,
+    });
+    if a.json {
+        println!("{summary}");
+    } else {
+        let threads = candle_core::utils::get_num_threads();
+        println!("model {}; {} answers, {tokens} tokens; {threads} threads; tokens identical with and without drafts", a.model.display(), rows.len());
+        println!("| | plain greedy | speculative (n-gram drafts) |");
+        println!("|---|---|---|");
+        println!(
+            "| decode tokens/s | {:.1} | {:.1} ({:.2}x) |",
+            decoded / plain_s,
+            decoded / draft_s,
+            plain_s / draft_s
+        );
+        println!("| forward passes after the prompt | {plain_passes} | {passes} |");
+        println!(
+            "| drafted / accepted | | {drafted} / {accepted} ({:.0}%) |",
+            100.0 * accepted as f64 / drafted.max(1) as f64
+        );
     }
     Ok(0)
 }

@@ -253,6 +253,10 @@ pub struct PredictArgs {
     /// Drop candidates whose grasp point is a fallback farther than this (metres).
     #[arg(long)]
     max_fallback_distance: Option<f64>,
+    /// Speculative decoding: n-gram drafts from the prompt and the earlier answers of this run's
+    /// tasks, verified several tokens a pass (the same answer; docs/models.md).
+    #[arg(long)]
+    speculative: bool,
     /// Write prediction.json and overlay.png (overlay_<i>.png for further tasks) into this folder.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -318,11 +322,14 @@ fn predict_and_report(
         "try a lower --threshold or give --grasps",
     )?;
     let proposals = run.map(|r| r.proposals);
-    let options = PredictOptions::with(
+    let mut options = PredictOptions::with(
         template,
         Some(args.max_new_tokens),
         args.max_fallback_distance,
     );
+    if args.speculative {
+        options.generation.draft = Some(Default::default());
+    }
     if let Some(out) = &args.out {
         if out.exists() && !out.is_dir() {
             return Err(InferError::Argument {

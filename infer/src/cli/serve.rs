@@ -45,6 +45,12 @@ pub struct ServeCmd {
     /// Time a request's head (start line and headers, at most 64 KiB, else 431) may take to arrive; a kept-alive connection idle this long is closed too: 10s, 500ms.
     #[arg(long, default_value = "10s", value_parser = parse_duration)]
     header_timeout: Duration,
+    /// Frames' decoder prefixes kept for their next requests (BOS and the image block run once per frame; a request about a kept frame skips the vision encoding and that prefill): 256MiB, 0 keeps none.
+    #[arg(long, default_value = "256MiB", value_parser = parse_size_or_zero)]
+    prefix_cache: usize,
+    /// Speculative decoding: n-gram drafts from the prompt and the latest answers, verified several tokens a pass (the same answers, faster when answers repeat their phrasing; docs/models.md).
+    #[arg(long)]
+    speculative: bool,
     /// Contact-GraspNet checkpoint for /v1/propose and "propose": true (default: $GRASPMOLMO_PROPOSER_CHECKPOINT or the cache of `graspmolmo fetch proposer`; without one, proposing answers 501).
     #[arg(long, conflicts_with = "no_proposer")]
     proposer_checkpoint: Option<PathBuf>,
@@ -79,6 +85,13 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
 
 /// `64MiB`, `512KiB`, `1MB`, `1000000` (bytes).
 pub fn parse_size(s: &str) -> Result<usize, String> {
+    Some(parse_size_or_zero(s)?)
+        .filter(|&v| v > 0)
+        .ok_or_else(|| format!("{:?}: must be positive", s.trim()))
+}
+
+/// [`parse_size`] that also takes 0 (a cache that keeps nothing).
+pub fn parse_size_or_zero(s: &str) -> Result<usize, String> {
     let s = s.trim();
     let i = s.find(|c: char| !c.is_ascii_digit()).unwrap_or(s.len());
     let n: usize = s[..i]
@@ -99,8 +112,7 @@ pub fn parse_size(s: &str) -> Result<usize, String> {
         }
     };
     n.checked_mul(mult)
-        .filter(|&v| v > 0)
-        .ok_or_else(|| format!("{s:?}: must be positive and fit in memory"))
+        .ok_or_else(|| format!("{s:?}: must fit in memory"))
 }
 
 impl ServeCmd {
@@ -169,6 +181,8 @@ impl ServeCmd {
                 header_timeout: self.header_timeout,
             },
             proposer_checkpoint,
+            prefix_cache_bytes: self.prefix_cache,
+            speculative: self.speculative,
         };
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -244,7 +258,8 @@ pub fn run_bench(
         candle_core::DType::F32,
         &device,
         PredictOptions::default(),
-    )?;
+    )?
+    .with_prefix_cache(0);
     let decoded = req.decode().map_err(|e| InferError::Argument {
         what: "sample scene",
         why: e.to_string(),
@@ -293,6 +308,10 @@ pub fn run_bench(
         max_body: 64 << 20,
         limits: Limits::default(),
         proposer_checkpoint: None,
+        // Every request is about the same frame: without this, all but the first would be
+        // answered from its prefix (the figures compare the whole work).
+        prefix_cache_bytes: 0,
+        speculative: false,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

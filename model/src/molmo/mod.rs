@@ -94,6 +94,13 @@ impl Molmo {
             .chain([&self.lm_head])
     }
 
+    /// Bytes of weights one decode step reads: every block's four projections and the LM head
+    /// in their stored form (the norms and the one embedding row are left out, well under 0.1%
+    /// of them; the KV cache is counted by the caller, it grows with the sequence).
+    pub fn decode_weight_bytes(&self) -> usize {
+        self.projections().map(Proj::weight_bytes).sum()
+    }
+
     /// Every block-quantized matrix with its full tensor name (blocks, then the LM head).
     pub fn quantized_tensors(
         &self,
@@ -390,12 +397,31 @@ impl Molmo {
         image: Option<&EncodedImage>,
         cache: &mut KvCache,
     ) -> Result<Tensor> {
+        self.logits(&self.forward_last(input_ids, image, cache)?)
+    }
+
+    /// The logits of every position of `input_ids` (one sequence, continuing `cache`), one row
+    /// of f32 per token: what verifying a speculative draft needs.
+    pub fn forward_rows(&self, input_ids: &[u32], cache: &mut KvCache) -> Result<Vec<Vec<f32>>> {
+        let x = self.embed(&[input_ids.to_vec()])?;
+        let (hidden, _) = self.decode_hidden(x, cache, false)?;
+        Ok(self.logits(&hidden)?.squeeze(0)?.to_vec2()?)
+    }
+
+    /// [`Self::forward`] up to the last position's final hidden state [B, hidden] (before the
+    /// output head).
+    pub fn forward_last(
+        &self,
+        input_ids: &[Vec<u32>],
+        image: Option<&EncodedImage>,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         let mut x = self.embed(input_ids)?;
         if let Some(img) = image {
             x = self.inject(&x, img)?;
         }
         let l = x.dim(1)?;
         let (hidden, _) = self.decode_hidden(x, cache, false)?;
-        self.logits(&hidden.narrow(1, l - 1, 1)?.squeeze(1)?)
+        Ok(hidden.narrow(1, l - 1, 1)?.squeeze(1)?)
     }
 }
