@@ -352,10 +352,7 @@ impl Molmo {
         cfg: &GenerationConfig,
         cancelled: &dyn Fn() -> bool,
     ) -> Result<Vec<Generation>> {
-        let shared = match suffixes {
-            [_, _, ..] => common_prefix_len(suffixes),
-            _ => 0,
-        };
+        let shared = common_prefix_len(suffixes);
         let prefix = match shared {
             0 => prefix.clone(),
             n => self.extend(prefix, &suffixes[0][..n], None)?,
@@ -482,10 +479,7 @@ impl Molmo {
         cfg: &GenerationConfig,
         cancelled: &dyn Fn() -> bool,
     ) -> Result<Vec<Generation>> {
-        let shared = match prompts {
-            [_, _, ..] => common_prefix_len(prompts),
-            _ => 0,
-        };
+        let shared = common_prefix_len(prompts);
         let last_image_position = image.map_or(0, |img| {
             img.positions
                 .iter()
@@ -512,11 +506,14 @@ impl Molmo {
     }
 }
 
-/// Length of the start all `seqs` share.
+/// Length of the start all `seqs` share; 0 for fewer than two (nothing is shared).
 fn common_prefix_len(seqs: &[Vec<u32>]) -> usize {
-    let Some((first, rest)) = seqs.split_first() else {
+    let [first, rest @ ..] = seqs else {
         return 0;
     };
+    if rest.is_empty() {
+        return 0;
+    }
     rest.iter().fold(first.len(), |n, s| {
         first[..n].iter().zip(s).take_while(|(a, b)| a == b).count()
     })
