@@ -40,7 +40,7 @@ pub struct GenerationConfig {
 }
 
 /// Prompt-lookup drafts (n-gram speculative decoding): after each token, the longest suffix of
-/// the sequence so far (up to `max_ngram` tokens) is looked up, latest first, in the sequence
+/// the sequence so far (`max_ngram` down to `min_ngram` tokens) is looked up, latest first, in the sequence
 /// itself (prompt and answer) and then in `corpus` (answers seen before, descriptions from
 /// training data), and the `max_draft` tokens that followed it there are proposed. One forward
 /// pass over the proposal checks every drafted token against the model's own argmax; the
@@ -48,15 +48,20 @@ pub struct GenerationConfig {
 /// output is the one of plain greedy decoding.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NgramDraft {
+    /// The shortest suffix looked up: a single token's continuation is mostly a guess.
+    pub min_ngram: usize,
     pub max_ngram: usize,
     pub max_draft: usize,
     pub corpus: std::sync::Arc<Vec<Vec<u32>>>,
 }
 
 impl Default for NgramDraft {
-    /// Trigrams at most, 8 tokens per draft, no corpus (the prompt and the answer only).
+    /// Bigrams to trigrams, 8 tokens per draft, no corpus (the prompt and the answer only).
+    /// Single-token lookups cost more than they save: on the pointer fixture's answers with the
+    /// prompt as the only source they were 2% right (0.79x the tokens/s), bigrams and up 1.00x.
     fn default() -> Self {
         Self {
+            min_ngram: 2,
             max_ngram: 3,
             max_draft: 8,
             corpus: Default::default(),
@@ -71,7 +76,7 @@ impl NgramDraft {
         if limit == 0 {
             return Vec::new();
         }
-        for n in (1..=self.max_ngram.min(seq.len())).rev() {
+        for n in (self.min_ngram.max(1)..=self.max_ngram.min(seq.len())).rev() {
             let key = &seq[seq.len() - n..];
             // The sequence itself, its last n-gram (the key) excluded, latest match first.
             let own = &seq[..seq.len() - 1];

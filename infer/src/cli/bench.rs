@@ -130,6 +130,9 @@ pub enum BenchCommand {
         learn: bool,
         #[arg(long, default_value_t = 8)]
         max_draft: usize,
+        /// The shortest n-gram looked up (1 also drafts after single tokens).
+        #[arg(long, default_value_t = 2)]
+        min_ngram: usize,
         #[arg(long, default_value_t = 256)]
         max_new_tokens: usize,
         #[arg(long, default_value_t = 3)]
@@ -259,6 +262,7 @@ impl BenchCommand {
                 draft_corpus,
                 learn,
                 max_draft,
+                min_ngram,
                 max_new_tokens,
                 runs,
                 dtype,
@@ -270,6 +274,7 @@ impl BenchCommand {
                 draft_corpus,
                 learn,
                 max_draft,
+                min_ngram,
                 max_new_tokens,
                 runs: runs.max(1),
                 dtype,
@@ -417,6 +422,7 @@ struct SpeculativeArgs {
     draft_corpus: Option<PathBuf>,
     learn: bool,
     max_draft: usize,
+    min_ngram: usize,
     max_new_tokens: usize,
     runs: usize,
     dtype: DtypeArg,
@@ -457,6 +463,7 @@ fn bench_speculative(a: &SpeculativeArgs) -> anyhow::Result<u8> {
             let cfg = GenerationConfig {
                 draft: Some(NgramDraft {
                     max_draft: a.max_draft,
+                    min_ngram: a.min_ngram,
                     corpus: std::sync::Arc::new(corpus.clone()),
                     ..Default::default()
                 }),
