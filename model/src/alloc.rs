@@ -1,5 +1,5 @@
-//! The allocator setting the binaries use, and the process's peak memory (the fused CPU kernels
-//! live in `ops`).
+//! The allocator setting the binaries use, the process's peak memory and a tensor's bytes (the
+//! fused CPU kernels live in `ops`).
 
 /// Keeps freed memory mapped for reuse when the binary's global allocator is mimalloc: without
 /// it, the large intermediates of every layer go back to the OS and are faulted in (zeroed) again
@@ -26,6 +26,11 @@ pub fn purge_freed_memory_after(delay_ms: i64) {
 pub fn collect_freed_memory() {
     // SAFETY: mi_collect only walks the allocator's own free lists.
     unsafe { libmimalloc_sys::mi_collect(true) };
+}
+
+/// Bytes of a tensor's elements (what it holds in memory, its storage shared or not).
+pub fn tensor_bytes(t: &candle_core::Tensor) -> usize {
+    t.elem_count() * t.dtype().size_in_bytes()
 }
 
 /// Peak resident set size of this process (VmHWM), in bytes, where /proc exposes it.

@@ -55,8 +55,7 @@ impl Dense {
 
     /// Bytes of the weight and bias.
     pub(crate) fn bytes(&self) -> usize {
-        let size = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
-        size(self.0.weight()) + self.0.bias().map_or(0, size)
+        crate::tensor_bytes(self.0.weight()) + self.0.bias().map_or(0, crate::tensor_bytes)
     }
 }
 

@@ -199,6 +199,19 @@ fn sample_top_p(logits: &[f32], temperature: f64, top_p: f64, rng: &mut StdRng) 
 }
 
 impl GenerationConfig {
+    /// Checks the settings and asks `cancelled` before the first pass; false when no token is
+    /// wanted (`max_new_tokens` 0: nothing to run).
+    fn start(&self, cancelled: &dyn Fn() -> bool) -> Result<bool> {
+        self.check()?;
+        if self.max_new_tokens == 0 {
+            return Ok(false);
+        }
+        if cancelled() {
+            return Err(ModelError::Cancelled { tokens: 0 });
+        }
+        Ok(true)
+    }
+
     fn check(&self) -> Result<()> {
         if let Sampling::TopP {
             temperature, top_p, ..
@@ -239,12 +252,8 @@ impl Molmo {
         cfg: &GenerationConfig,
         cancelled: &dyn Fn() -> bool,
     ) -> Result<Generation> {
-        cfg.check()?;
-        if cfg.max_new_tokens == 0 {
+        if !cfg.start(cancelled)? {
             return Ok(Generation::empty());
-        }
-        if cancelled() {
-            return Err(ModelError::Cancelled { tokens: 0 });
         }
         let mut cache = self.new_cache();
         let t = Instant::now();
@@ -271,13 +280,10 @@ impl Molmo {
         }
         let start = Instant::now();
         let mut cache = prefix.cache.clone();
-        let last = match image {
-            Some(img) => {
-                let shifted = self.shifted(img, prefix.len())?;
-                self.forward_last(&[tokens.to_vec()], Some(&shifted), &mut cache)?
-            }
-            None => self.forward_last(&[tokens.to_vec()], None, &mut cache)?,
-        };
+        let image = image
+            .map(|img| self.shifted(img, prefix.len()))
+            .transpose()?;
+        let last = self.forward_last(&[tokens.to_vec()], image.as_ref(), &mut cache)?;
         let mut all = prefix.tokens.clone();
         all.extend_from_slice(tokens);
         Ok(Prefix {
@@ -326,12 +332,8 @@ impl Molmo {
         cfg: &GenerationConfig,
         cancelled: &dyn Fn() -> bool,
     ) -> Result<Generation> {
-        cfg.check()?;
-        if cfg.max_new_tokens == 0 {
+        if !cfg.start(cancelled)? {
             return Ok(Generation::empty());
-        }
-        if cancelled() {
-            return Err(ModelError::Cancelled { tokens: 0 });
         }
         let mut cache = prefix.cache.clone();
         let t = Instant::now();
@@ -499,10 +501,7 @@ impl Molmo {
                 .map(|p| self.generate_until(p, image, cfg, cancelled))
                 .collect();
         }
-        cfg.check()?;
-        if cancelled() {
-            return Err(ModelError::Cancelled { tokens: 0 });
-        }
+        cfg.start(cancelled)?;
         let prefix = self.prefix(&prompts[0][..shared], image)?;
         prompts
             .iter()
@@ -564,8 +563,7 @@ impl Prefix {
 
     /// Bytes held: the keys and values of every layer, and the last hidden state.
     pub fn bytes(&self) -> usize {
-        let size = |t: &candle_core::Tensor| t.elem_count() * t.dtype().size_in_bytes();
-        self.cache.bytes() + self.last.as_ref().map_or(0, size)
+        self.cache.bytes() + self.last.as_ref().map_or(0, crate::tensor_bytes)
     }
 }
 

@@ -21,7 +21,7 @@ pub mod quantized;
 mod simd;
 
 pub use alloc::{
-    collect_freed_memory, keep_freed_memory, peak_rss_bytes, purge_freed_memory_after,
+    collect_freed_memory, keep_freed_memory, peak_rss_bytes, purge_freed_memory_after, tensor_bytes,
 };
 pub use autograd::AutogradScope;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};

@@ -197,10 +197,7 @@ impl Proj {
         match self {
             Proj::Dense { dense, .. } => dense.bytes(),
             Proj::Quantized { w, bias, .. } => {
-                w.storage_size_in_bytes()
-                    + bias
-                        .as_ref()
-                        .map_or(0, |b| b.elem_count() * b.dtype().size_in_bytes())
+                w.storage_size_in_bytes() + bias.as_ref().map_or(0, crate::tensor_bytes)
             }
         }
     }

@@ -135,7 +135,7 @@ pub fn bench_model(
         next_task_first_token_s: vec![],
         load_s,
         peak_rss_bytes: None,
-        decode_bytes_per_token: model.decode_weight_bytes() as u64,
+        decode_bytes_per_token: 0,
         bandwidth_bytes_per_s: None,
         decode_roofline_fraction: None,
         bf16_kernels: graspmolmo_model::bf16_kernels(),

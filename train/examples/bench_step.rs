@@ -99,7 +99,7 @@ fn main() -> anyhow::Result<()> {
                 let bytes: usize = g
                     .get_ids()
                     .filter_map(|id| g.get_id(*id))
-                    .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+                    .map(graspmolmo_model::tensor_bytes)
                     .sum();
                 eprintln!(
                     "{name}: gradients held {:.2} GiB in {} tensors",

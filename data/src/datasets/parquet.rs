@@ -293,6 +293,11 @@ const FILE_METADATA: Ty = Ty::Struct(
     ],
 );
 
+/// A compact-protocol integer's value from its zigzag varint.
+fn zigzag(z: u64) -> i64 {
+    (z >> 1) as i64 ^ -((z & 1) as i64)
+}
+
 /// A walk over thrift compact-protocol values that reads nothing into memory.
 struct Thrift<'a> {
     bytes: &'a [u8],
@@ -329,8 +334,7 @@ impl Thrift<'_> {
     /// -2,818,572,288 read as 1.4 GB).
     fn int(&mut self, kind: u8) -> std::result::Result<i64, String> {
         let at = self.at;
-        let z = self.varint()?;
-        let v = (z >> 1) as i64 ^ -((z & 1) as i64);
+        let v = zigzag(self.varint()?);
         let fits = match kind {
             4 => i16::try_from(v).is_ok(),
             5 => i32::try_from(v).is_ok(),
@@ -488,10 +492,7 @@ impl Thrift<'_> {
             return Ok(None);
         }
         *id = match h >> 4 {
-            0 => {
-                let z = self.varint()?;
-                (z >> 1) as i64 ^ -((z & 1) as i64)
-            }
+            0 => zigzag(self.varint()?),
             delta => *id + i64::from(delta),
         };
         Ok(Some(h & 0x0f))

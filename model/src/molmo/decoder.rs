@@ -206,11 +206,11 @@ impl KvCache {
 
     /// Bytes held by the keys and values.
     pub fn bytes(&self) -> usize {
-        let size = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
+        use crate::tensor_bytes;
         self.layers
             .iter()
             .flatten()
-            .map(|(k, v)| size(k) + size(v))
+            .map(|(k, v)| tensor_bytes(k) + tensor_bytes(v))
             .sum()
     }
 }
