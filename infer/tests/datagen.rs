@@ -184,3 +184,87 @@ fn a_library_folder_generates_scenes_with_its_annotations() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// The curriculum flags (`--objects`, `--camera-distance`, `--fov`, `--palette`) reach the
+/// scenes: every view's field of view within `--fov`, one object per view; bad ranges and an
+/// unknown palette are refused naming the flag (exit 2) before anything is written.
+#[test]
+fn curriculum_flags_shape_the_scenes_and_bad_values_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    for (flag, value) in [
+        ("--fov", "50-200"),
+        ("--fov", "65-45"),
+        ("--camera-distance", "0-1"),
+        ("--palette", "rainbow"),
+    ] {
+        let out = dir.path().join("refused");
+        let o = bin()
+            .args([
+                "datagen", "--assets", "builtin", "--scenes", "1", flag, value, "--out",
+            ])
+            .arg(&out)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {stderr}");
+        assert!(stderr.contains(&flag[2..]), "{flag} {value}: {stderr}");
+        assert!(!out.exists(), "{flag} {value} wrote {}", out.display());
+    }
+    if !renderer_for_tests() {
+        return;
+    }
+    let data = dir.path().join("prism");
+    run_ok(
+        bin()
+            .args([
+                "datagen",
+                "--assets",
+                "builtin",
+                "--scenes",
+                "3",
+                "--views",
+                "2",
+                "--width",
+                "160",
+                "--height",
+                "120",
+                "--objects",
+                "1-1",
+                "--camera-distance",
+                "0.3-0.6",
+                "--fov",
+                "40-60",
+                "--palette",
+                "category",
+                "--seed",
+                "5",
+                "--test-every",
+                "1000",
+                "--json",
+                "--out",
+            ])
+            .arg(&data),
+    );
+    let prism = Prism::open(&data).unwrap();
+    let rows = prism.rows(Split::Train).unwrap();
+    let views: BTreeSet<(String, String)> = rows
+        .iter()
+        .map(|r| (r.scene_path.clone(), r.view_id.clone()))
+        .collect();
+    assert!(!views.is_empty());
+    for (scene, view) in views {
+        let v = prism.scene(&scene).unwrap().view(&view).unwrap();
+        let f = v.intrinsics.k[0][0];
+        let dfov = 2.0 * (100.0 / f).atan().to_degrees();
+        assert!(
+            (40.0 - 1e-6..=60.0 + 1e-6).contains(&dfov),
+            "{scene} {view}: {dfov} degrees"
+        );
+        let categories: BTreeSet<String> = v
+            .obs
+            .iter()
+            .map(|o| o.annotation.object_category.clone())
+            .collect();
+        assert_eq!(categories.len(), 1, "{scene} {view}: {categories:?}");
+    }
+}

@@ -245,7 +245,10 @@ impl Module for Proj {
                     let w = w.dequantize(x.device())?.to_dtype(x.dtype())?;
                     return Dense::new(w, bias.clone()).forward(x);
                 }
-                let y = mm.forward(&x.contiguous()?)?;
+                let y = match q4k_rows(w, x)? {
+                    Some(y) => y,
+                    None => mm.forward(&x.contiguous()?)?,
+                };
                 match bias {
                     Some(b) => y.broadcast_add(b),
                     None => Ok(y),
@@ -253,6 +256,77 @@ impl Module for Proj {
             }
         }
     }
+}
+
+/// Outputs per parallel task in [`q4k_rows`]: enough block dot products to outweigh a task's
+/// cost, few enough to spread a 3584-row matrix over many threads.
+const Q4K_OUTPUTS_PER_TASK: usize = 32;
+
+/// `x @ w^T` for a Q4_K CPU matrix `w` [n, k] on its own blocks, for the rows of a decode step,
+/// a speculative verification or a next task's suffix (fewer than [`DEQUANTIZE_ROWS`]; more
+/// take the dequantized GEMM): each row of `x`
+/// quantized to Q8_K once, then one block dot product per (row, output), outputs in parallel,
+/// with candle's `vec_dot` kernel (AVX2 where the CPU has it, as in llama.cpp). candle's own
+/// quantized matmul packs a second, tiled copy of every Q4_K matrix on x86 the first time it
+/// runs (`repack_x86`), which doubles a q4 model's weight memory; this reads the stored blocks
+/// only, so a q4 model holds one copy. Its cost grows with each row (the 4-bit unpacking is
+/// redone per row, where candle's tiles unpack once per tile of rows): on the 2-core EPYC the
+/// 7B's 20-row suffix takes 4.4 s here against candle's 1.8 s once its copy is packed (15 s
+/// the first time), and a decode row 0.44 s against 4.1 s (docs/models.md). `None` where it
+/// does not apply (another block format, device or dtype).
+fn q4k_rows(w: &QTensor, x: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8K, GgmlType, QK_K};
+    if w.dtype() != GgmlDType::Q4K || !w.device().is_cpu() || x.dtype() != DType::F32 {
+        return Ok(None);
+    }
+    let (n, k) = w.shape().dims2()?;
+    if k == 0 || !k.is_multiple_of(QK_K) || x.dim(candle_core::D::Minus1)? != k {
+        return Ok(None);
+    }
+    let per_row = k / QK_K;
+    let data = w.data()?;
+    let bytes: &[u8] = &data;
+    if bytes.len() != n * per_row * std::mem::size_of::<BlockQ4K>()
+        || !(bytes.as_ptr() as usize).is_multiple_of(std::mem::align_of::<BlockQ4K>())
+    {
+        return Ok(None);
+    }
+    // SAFETY: a CPU Q4_K storage is a `Vec<BlockQ4K>` (a `repr(C)` struct of an f16 pair and
+    // byte arrays, valid for any bits); length and alignment are checked above.
+    let blocks: &[BlockQ4K] =
+        unsafe { std::slice::from_raw_parts(bytes.as_ptr().cast(), n * per_row) };
+    let xs = x.flatten_all()?.to_vec1::<f32>()?;
+    let m = xs.len() / k;
+    let mut xq = vec![BlockQ8K::zeros(); m * per_row];
+    for (row, q) in xs.chunks_exact(k).zip(xq.chunks_exact_mut(per_row)) {
+        BlockQ8K::from_float(row, q);
+    }
+    // Output-major while computing (each task owns a run of outputs for every row).
+    let mut by_output = vec![0f32; n * m];
+    by_output
+        .par_chunks_mut(Q4K_OUTPUTS_PER_TASK * m)
+        .enumerate()
+        .for_each(|(t, chunk)| {
+            let first = t * Q4K_OUTPUTS_PER_TASK;
+            for (j, outs) in chunk.chunks_exact_mut(m).enumerate() {
+                let o = first + j;
+                let wr = &blocks[o * per_row..(o + 1) * per_row];
+                for (r, y) in outs.iter_mut().enumerate() {
+                    *y = BlockQ4K::vec_dot(k, wr, &xq[r * per_row..(r + 1) * per_row]);
+                }
+            }
+        });
+    let mut out = vec![0f32; m * n];
+    for (o, ys) in by_output.chunks_exact(m).enumerate() {
+        for (r, &y) in ys.iter().enumerate() {
+            out[r * n + o] = y;
+        }
+    }
+    let mut dims = x.dims().to_vec();
+    if let Some(last) = dims.last_mut() {
+        *last = n;
+    }
+    Tensor::from_vec(out, dims, x.device()).map(Some)
 }
 
 /// The bf16 matrix of a Q8_0 CPU tensor [n, k], rows in parallel: `scale * q` rounded once, the
@@ -309,6 +383,41 @@ mod tests {
         assert_eq!(crate::simd::max_abs_diff(&ours, &want), 0.0);
         let q4 = QTensor::quantize(&t, GgmlDType::Q4_0).unwrap();
         assert!(q8_0_to_bf16(&q4).unwrap().is_none());
+    }
+
+    /// Decode's Q4_K product on the stored blocks gives candle's quantized matmul's values
+    /// (the same Q8_K activations and block kernel; only the summation order of candle's
+    /// repacked tiles differs), for one row and for a verification's few, and refuses other
+    /// block formats.
+    #[test]
+    fn q4k_rows_on_the_stored_blocks_match_candles_quantized_matmul() {
+        let w = crate::simd::seeded(&[160, 512], 0.05, 5)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let q = Arc::new(QTensor::quantize(&w, GgmlDType::Q4K).unwrap());
+        let mm = QMatMul::from_arc(q.clone()).unwrap();
+        for rows in [1usize, 3, DEQUANTIZE_ROWS - 1] {
+            let x = crate::simd::seeded(&[1, rows, 512], 1.0, 7 + rows as u64)
+                .to_dtype(DType::F32)
+                .unwrap();
+            let ours = q4k_rows(&q, &x).unwrap().expect("Q4_K on the CPU");
+            assert_eq!(ours.dims(), &[1, rows, 160]);
+            let want = mm.forward(&x).unwrap();
+            let scale = want
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let err = crate::simd::max_abs_diff(&ours, &want);
+            assert!(err <= 1e-5 * scale, "{rows} rows: {err} of {scale}");
+        }
+        let q8 = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
+        let x = crate::simd::seeded(&[1, 1, 512], 1.0, 3)
+            .to_dtype(DType::F32)
+            .unwrap();
+        assert!(q4k_rows(&q8, &x).unwrap().is_none());
     }
 
     #[test]

@@ -40,6 +40,28 @@ impl Mode {
     }
 }
 
+/// How objects' parts are coloured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Palette {
+    /// As the original's procedural stand-ins: every part of every object a random colour.
+    Random,
+    /// Every (category, part) its own colour of a fixed 20-colour table (Kelly's colours of
+    /// maximum contrast), jittered by up to 0.04 per channel: a category is told by its colours,
+    /// which a small vision tower trained from random weights can learn (the mini model's data).
+    Category,
+}
+
+impl Palette {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "random" => Some(Self::Random),
+            "category" => Some(Self::Category),
+            _ => None,
+        }
+    }
+}
+
 /// The parameters of §5.5's table (`config/scene_gen.yaml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SceneConfig {
@@ -64,6 +86,7 @@ pub struct SceneConfig {
     pub object_set_tries: usize,
     pub placement_tries: usize,
     pub mode: Mode,
+    pub palette: Palette,
 }
 
 impl Default for SceneConfig {
@@ -90,6 +113,7 @@ impl Default for SceneConfig {
             object_set_tries: 50,
             placement_tries: 100,
             mode: Mode::Compat,
+            palette: Palette::Random,
         }
     }
 }
@@ -514,6 +538,51 @@ fn place(
     placed
 }
 
+/// Kelly's 22 colours of maximum contrast without white and black (sRGB).
+const KELLY: [u32; 20] = [
+    0xF3C300, 0x875692, 0xF38400, 0xA1CAF1, 0xBE0032, 0xC2B280, 0x848482, 0x008856, 0xE68FAC,
+    0x0067A5, 0xF99379, 0x604E97, 0xF6A600, 0xB3446C, 0xDCD300, 0x882D17, 0x8DB600, 0x654522,
+    0xE25822, 0x2B3D26,
+];
+
+/// The built-in categories in the order their parts take [`KELLY`]'s colours.
+const PALETTE_CATEGORIES: [(&str, usize); 8] = [
+    ("Mug", 2),
+    ("Teapot", 4),
+    ("Knife", 2),
+    ("Spatula", 2),
+    ("Bottle", 3),
+    ("Pan", 2),
+    ("Scissors", 3),
+    ("Hammer", 2),
+];
+
+/// [`Palette::Category`]'s colours of `category`'s `n` parts: the built-in categories' parts
+/// each their own table colour, another category's from the FNV-1a hash of its name.
+fn category_palette(category: &str, n: usize, rng: &mut SplitMix64) -> Vec<[f32; 3]> {
+    let mut offset = 0;
+    let mut start = None;
+    for (c, parts) in PALETTE_CATEGORIES {
+        if c == category {
+            start = Some(offset);
+        }
+        offset += parts;
+    }
+    let start = start.unwrap_or_else(|| {
+        category.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+        }) as usize
+    });
+    (0..n)
+        .map(|p| {
+            let h = KELLY[(start + p) % KELLY.len()];
+            // Jittered in sRGB, as part_palette draws.
+            [(h >> 16) & 255, (h >> 8) & 255, h & 255]
+                .map(|c| srgb_to_linear(c as f64 / 255.0 + rng.uniform(-0.04, 0.04)))
+        })
+        .collect()
+}
+
 fn part_palette(n: usize, rng: &mut SplitMix64) -> Vec<[f32; 3]> {
     (0..n)
         .map(|_| {
@@ -668,7 +737,10 @@ fn arrange(
         let asset = &assets[p.asset];
         let world_from_object: Transform<World, super::antipodal::Object> =
             pose(&p.rotation, p.translation);
-        let colors = part_palette(asset.mesh.parts.len(), rng);
+        let colors = match cfg.palette {
+            Palette::Random => part_palette(asset.mesh.parts.len(), rng),
+            Palette::Category => category_palette(&asset.category, asset.mesh.parts.len(), rng),
+        };
         let mesh = asset.mesh.clone().transformed(&p.rotation, p.translation);
         let node_index = nodes.len();
         nodes.push(node(
@@ -788,6 +860,57 @@ fn arrange(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Linear RGB back to sRGB in 0-1.
+    fn srgb(c: f32) -> f64 {
+        let c = c as f64;
+        if c <= 0.0031308 {
+            c * 12.92
+        } else {
+            1.055 * c.powf(1.0 / 2.4) - 0.055
+        }
+    }
+
+    #[test]
+    fn the_category_palette_gives_each_built_in_part_its_own_colour_within_the_jitter() {
+        let mut rng = SplitMix64(7);
+        let mut all: Vec<(String, [f64; 3])> = Vec::new();
+        for (category, parts) in PALETTE_CATEGORIES {
+            let table: Vec<[f64; 3]> = (0..parts)
+                .map(|p| {
+                    let h = KELLY[(all.len() + p) % KELLY.len()];
+                    [(h >> 16) & 255, (h >> 8) & 255, h & 255].map(|c| c as f64 / 255.0)
+                })
+                .collect();
+            // Two draws of one category: each part within the jitter of its table colour.
+            for _ in 0..2 {
+                let got = category_palette(category, parts, &mut rng);
+                for (g, t) in got.iter().zip(&table) {
+                    for k in 0..3 {
+                        let d = (srgb(g[k]) - t[k].clamp(0.0, 1.0)).abs();
+                        assert!(d <= 0.04 + 1e-4, "{category}: {d}");
+                    }
+                }
+            }
+            for (p, t) in table.into_iter().enumerate() {
+                all.push((format!("{category}/{p}"), t));
+            }
+        }
+        // The 20 built-in parts take the 20 table colours, no two alike.
+        assert_eq!(all.len(), KELLY.len());
+        for (i, (a, ca)) in all.iter().enumerate() {
+            for (b, cb) in &all[i + 1..] {
+                let d: f64 = (0..3).map(|k| (ca[k] - cb[k]).abs()).sum();
+                assert!(d > 0.1, "{a} and {b} look alike");
+            }
+        }
+        // Another library's category still gets colours, the same ones for the same name.
+        let (mut r1, mut r2) = (SplitMix64(1), SplitMix64(1));
+        assert_eq!(
+            category_palette("Colander", 3, &mut r1),
+            category_palette("Colander", 3, &mut r2)
+        );
+    }
 
     #[test]
     fn tanner_helland_at_known_temperatures() {

@@ -10,7 +10,7 @@ use graspmolmo_data::datagen::llm::LlmConfig;
 use graspmolmo_data::datagen::pipeline::{
     builtin_scene_assets, builtin_tasks, generate, DatagenConfig, Matching,
 };
-use graspmolmo_data::datagen::scene::{Mode, SceneConfig};
+use graspmolmo_data::datagen::scene::{Mode, Palette, SceneConfig};
 use graspmolmo_data::datagen::{acronym, antipodal::AntipodalConfig, assets};
 use graspmolmo_infer::InferError;
 
@@ -48,18 +48,33 @@ fn parse_objects(s: &str) -> Result<(usize, usize), String> {
     Ok((lo, hi))
 }
 
-/// `LO-HI` metres, 0 < LO <= HI.
-fn parse_distance(s: &str) -> Result<(f64, f64), String> {
-    let bad = || format!("{s:?} is not LO-HI in metres (e.g. 0.25-1.25)");
+/// `LO-HI` in `unit` with 0 < LO <= HI < `max` (`example` shows the form).
+fn parse_range(s: &str, unit: &str, example: &str, max: f64) -> Result<(f64, f64), String> {
+    let bad = || format!("{s:?} is not LO-HI in {unit} (e.g. {example})");
     let (lo, hi) = s.split_once('-').ok_or_else(bad)?;
     let (lo, hi) = (
         lo.trim().parse::<f64>().map_err(|_| bad())?,
         hi.trim().parse::<f64>().map_err(|_| bad())?,
     );
-    if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
-        return Err(format!("{s:?}: need 0 < LO <= HI"));
+    if !(lo > 0.0 && lo <= hi && hi < max) {
+        let below = if max.is_finite() {
+            format!(" < {max}")
+        } else {
+            String::new()
+        };
+        return Err(format!("{s:?}: need 0 < LO <= HI{below}"));
     }
     Ok((lo, hi))
+}
+
+/// `LO-HI` metres of camera distance.
+fn parse_distance(s: &str) -> Result<(f64, f64), String> {
+    parse_range(s, "metres", "0.25-1.25", f64::INFINITY)
+}
+
+/// `LO-HI` degrees of diagonal field of view, below 180.
+fn parse_fov(s: &str) -> Result<(f64, f64), String> {
+    parse_range(s, "degrees", "60-110", 180.0)
 }
 
 /// A generation run.
@@ -106,6 +121,15 @@ pub struct RunArgs {
     /// 0.25-1.25; nearer cameras make larger objects, for a curriculum's first stage).
     #[arg(long, default_value = "0.25-1.25", value_parser = parse_distance)]
     camera_distance: (f64, f64),
+    /// Camera diagonal field of view, `LO-HI` in degrees (the original's 60-110; a narrower one
+    /// makes larger objects).
+    #[arg(long, default_value = "60-110", value_parser = parse_fov)]
+    fov: (f64, f64),
+    /// random: every part a random colour (the original's stand-ins); category: each category's
+    /// parts their own fixed colours (slightly jittered), so that a model trained from random
+    /// weights can tell the categories apart by colour (the mini model's data, docs/training.md).
+    #[arg(long, default_value = "random", value_parser = ["random", "category"])]
+    palette: String,
     /// Scene i goes to the test split when i % test-every == 0.
     #[arg(long, default_value_t = 10)]
     test_every: usize,
@@ -162,6 +186,8 @@ impl RunArgs {
                 mode: Mode::parse(&self.mode).unwrap_or(Mode::Compat),
                 objects: (self.objects.0, self.objects.1 + 1),
                 distance: self.camera_distance,
+                dfov_deg: self.fov,
+                palette: Palette::parse(&self.palette).unwrap_or(Palette::Random),
                 // A view needs two visible annotated grasps, one with a single object.
                 min_annotations_per_view: SceneConfig::default()
                     .min_annotations_per_view
