@@ -1,10 +1,20 @@
 //! Content hashes as the project writes them: lower-case hex of sha256 (the checksums of
-//! downloads, the image cache's names, `inspect`'s image digests, the prefix cache's frame keys).
+//! downloads, the image cache's names, `inspect`'s image digests, the prefix cache's frame keys),
+//! and FNV-1a for seeds derived from names.
 
 use std::io::Read;
 use std::path::Path;
 
 use sha2::{Digest, Sha256};
+
+/// FNV-1a (64-bit) of `s`: a small hash that is the same on every run and platform (seeds
+/// derived from names: the random baseline's per-sample seed, synthetic weights, the datagen
+/// palette of an unknown category).
+pub fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
 
 /// Lower-case hex of `bytes`.
 pub fn hex(bytes: &[u8]) -> String {

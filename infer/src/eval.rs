@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use graspmolmo_data::datasets::prism::{Prism, PrismRow, Split, FAR_CLIP};
 use graspmolmo_data::datasets::taskgrasp::{EvalTriple, TaskGraspImage};
 use graspmolmo_data::datasets::SampleError;
+use graspmolmo_data::hash::fnv1a;
 use graspmolmo_data::rng::SplitMix64;
 use graspmolmo_data::{CameraFromGrasp, Intrinsics, PointCloud, RgbImage};
 use serde::{Deserialize, Serialize};
@@ -167,13 +168,6 @@ fn answer_tasks(
             }
         }
     }
-}
-
-/// FNV-1a of a sample key (stable across runs and platforms).
-fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
 }
 
 /// The reason code of a failure message (`no_point: ...` -> `no_point`).

@@ -191,7 +191,6 @@ impl Proj {
         })
     }
 
-    /// The quantized matrix and its full tensor name, if this projection is quantized.
     /// Bytes one product reads: the weight in its stored form (blocks or dense) and the bias.
     pub(crate) fn weight_bytes(&self) -> usize {
         match self {
@@ -202,6 +201,7 @@ impl Proj {
         }
     }
 
+    /// The quantized matrix and its full tensor name, if this projection is quantized.
     pub(crate) fn qtensor(&self) -> Option<(&str, &Arc<QTensor>)> {
         match self {
             Proj::Quantized { name, w, .. } => Some((name, w)),
@@ -367,6 +367,16 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// The largest |value| of a tensor.
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     /// The parallel Q8_0 -> bf16 dequantization gives candle's dequantized values in bf16.
     #[test]
     fn q8_0_to_bf16_is_candles_dequantize() {
@@ -403,13 +413,7 @@ mod tests {
             let ours = q4k_rows(&q, &x).unwrap().expect("Q4_K on the CPU");
             assert_eq!(ours.dims(), &[1, rows, 160]);
             let want = mm.forward(&x).unwrap();
-            let scale = want
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = max_abs(&want);
             let err = crate::simd::max_abs_diff(&ours, &want);
             assert!(err <= 1e-5 * scale, "{rows} rows: {err} of {scale}");
         }
@@ -462,14 +466,6 @@ mod tests {
         let vb = VarBuilder::from_tensors(ts, DType::F32, &dev);
         let dense = Proj::new(k, n, true, vb.pp("p"), &DecoderWeights::Dense, false).unwrap();
         let want = dense.forward(&x).unwrap();
-        let max_abs = |t: &Tensor| {
-            t.abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
         let scale = max_abs(&want);
         // Q8_0 also rounds the activations to 8-bit blocks in the product.
         for (q, tol) in [(Quantization::Q8, 0.02f32), (Quantization::Q4, 0.1)] {

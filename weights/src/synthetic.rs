@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
+use graspmolmo_core::hash::fnv1a;
 
 /// Deterministic weights: each tensor's values depend only on the seed and its name.
 #[derive(Debug, Clone)]
@@ -44,12 +45,6 @@ impl SyntheticBackend {
     pub fn var_builder(&self, dtype: DType, device: &Device) -> candle_nn::VarBuilder<'static> {
         candle_nn::VarBuilder::from_backend(Box::new(self.clone()), dtype, device.clone())
     }
-}
-
-fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-    })
 }
 
 impl SimpleBackend for SyntheticBackend {

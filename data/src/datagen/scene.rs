@@ -568,11 +568,7 @@ fn category_palette(category: &str, n: usize, rng: &mut SplitMix64) -> Vec<[f32;
         }
         offset += parts;
     }
-    let start = start.unwrap_or_else(|| {
-        category.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-        }) as usize
-    });
+    let start = start.unwrap_or_else(|| crate::hash::fnv1a(category) as usize);
     (0..n)
         .map(|p| {
             let h = KELLY[(start + p) % KELLY.len()];
