@@ -294,7 +294,7 @@ impl SourceConfig {
             None => Ok(PrismTarget::Cot),
             Some(t) => PrismTarget::parse(t).ok_or_else(|| {
                 TrainError::Config(format!(
-                    "data source {:?}: target {t:?} is not cot, point or object",
+                    "data source {:?}: target {t:?} is not cot, point, object or named",
                     self.name
                 ))
             }),

@@ -576,27 +576,36 @@ pub enum PrismTarget {
     /// category comes from the image: a curriculum's first stage, which keeps the image's
     /// variation alive in a model trained from random weights (see docs/training.md, the learning check).
     Object,
+    /// "point to the mug" (the row's object named, no task): the answer of [`PrismTarget::Object`].
+    /// For views of several objects, where the point must find the named one among them: the
+    /// curriculum's step between one-object naming and the tasks.
+    Named,
 }
 
 /// The prompt of a [`PrismTarget::Object`] example.
 pub const OBJECT_PROMPT: &str = "point to the object";
 
 impl PrismTarget {
-    /// `cot`, `point` or `object`.
+    /// `cot`, `point`, `object` or `named`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "cot" => Some(PrismTarget::Cot),
             "point" => Some(PrismTarget::Point),
             "object" => Some(PrismTarget::Object),
+            "named" => Some(PrismTarget::Named),
             _ => None,
         }
     }
 
-    /// The prompt of `row` under this target.
-    pub fn prompt(self, row: &PrismRow) -> String {
+    /// The prompt of `row` (whose obs is `obs`) under this target.
+    pub fn prompt(self, row: &PrismRow, obs: &PrismObs) -> String {
         match self {
             PrismTarget::Cot | PrismTarget::Point => row.prompt(),
             PrismTarget::Object => OBJECT_PROMPT.to_string(),
+            PrismTarget::Named => format!(
+                "point to the {}",
+                obs.annotation.object_category.to_lowercase()
+            ),
         }
     }
 }
@@ -614,7 +623,7 @@ pub fn training_target(
     match target {
         PrismTarget::Cot => graspmolmo_target(&row.task, &row.matching_grasp_desc, point),
         PrismTarget::Point => point_xml(point),
-        PrismTarget::Object => format!(
+        PrismTarget::Object | PrismTarget::Named => format!(
             "The {} is here. {}",
             obs.annotation.object_category.to_lowercase(),
             point_xml(point)
@@ -685,12 +694,15 @@ mod tests {
             t(PrismTarget::Object),
             format!("The teapot is here. {point}")
         );
-        assert_eq!(PrismTarget::Object.prompt(&row), OBJECT_PROMPT);
-        assert_eq!(PrismTarget::Point.prompt(&row), row.prompt());
+        assert_eq!(t(PrismTarget::Named), t(PrismTarget::Object));
+        assert_eq!(PrismTarget::Object.prompt(&row, &obs), OBJECT_PROMPT);
+        assert_eq!(PrismTarget::Named.prompt(&row, &obs), "point to the teapot");
+        assert_eq!(PrismTarget::Point.prompt(&row, &obs), row.prompt());
         for (s, t) in [
             ("cot", PrismTarget::Cot),
             ("point", PrismTarget::Point),
             ("object", PrismTarget::Object),
+            ("named", PrismTarget::Named),
         ] {
             assert_eq!(PrismTarget::parse(s), Some(t));
         }

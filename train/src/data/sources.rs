@@ -70,7 +70,7 @@ impl Dataset for PrismSource {
         let target = prism::training_target(row, obs, view.rgb.width, view.rgb.height, self.target);
         Ok(Example {
             messages: vec![Message {
-                prompt: self.target.prompt(row),
+                prompt: self.target.prompt(row, obs),
                 target,
             }],
             image: ImageSource::Decoded(view.rgb),
