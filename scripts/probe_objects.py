@@ -38,16 +38,9 @@ def main():
     a = ap.parse_args()
     if a.named:
         return probe_named(a)
-    split = "test.csv" if "heldout" in a.data else "train.csv"
-    rows = list(csv.DictReader(open(f"{a.data}/{split}")))
-    seen, n, hit, chance, named = set(), 0, 0, 0.0, 0
+    n, hit, chance, named = 0, 0, 0.0, 0
     png = tempfile.NamedTemporaryFile(suffix=".png", delete=False).name
-    for r in rows:
-        if r["scene_path"] in seen:
-            continue
-        seen.add(r["scene_path"])
-        v = h5py.File(f"{a.data}/obs/{r['scene_path']}", "r")[r["view_id"]]
-        seg = v["seg"][()]
+    for v, seg in first_views(a.data):
         objects = objects_of(v)
         if not objects:
             continue
@@ -63,6 +56,19 @@ def main():
             break
     print(f"{a.checkpoint}: {n} scenes; the category named {named / n:.0%} (chance 1/8); "
           f"the point within 4 px of the object {hit / n:.0%} (a uniform point {chance / n:.1%})")
+
+
+def first_views(data):
+    """The first view of each scene of a PRISM folder, with its seg mask (`test.csv` when the
+    folder's name contains "heldout", `train.csv` otherwise)."""
+    split = "test.csv" if "heldout" in data else "train.csv"
+    seen = set()
+    for r in csv.DictReader(open(f"{data}/{split}")):
+        if r["scene_path"] in seen:
+            continue
+        seen.add(r["scene_path"])
+        v = h5py.File(f"{data}/obs/{r['scene_path']}", "r")[r["view_id"]]
+        yield v, v["seg"][()]
 
 
 def objects_of(view):
@@ -116,16 +122,9 @@ def ask(a, png, prompt):
 
 
 def probe_named(a):
-    split = "test.csv" if "heldout" in a.data else "train.csv"
-    rows = list(csv.DictReader(open(f"{a.data}/{split}")))
-    seen, scenes, n, hit, chance, picked, pick_chance = set(), 0, 0, 0, 0.0, 0, 0.0
+    scenes, n, hit, chance, picked, pick_chance = 0, 0, 0, 0.0, 0, 0.0
     png = tempfile.NamedTemporaryFile(suffix=".png", delete=False).name
-    for r in rows:
-        if r["scene_path"] in seen:
-            continue
-        seen.add(r["scene_path"])
-        v = h5py.File(f"{a.data}/obs/{r['scene_path']}", "r")[r["view_id"]]
-        seg = v["seg"][()]
+    for v, seg in first_views(a.data):
         objects = [(i, c) for i, c in objects_of(v) if (seg == i).any()]
         if len(objects) < 2 or len({c for _, c in objects}) < len(objects):
             continue
