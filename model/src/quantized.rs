@@ -280,7 +280,12 @@ fn q4k_rows(w: &QTensor, x: &Tensor) -> candle_core::Result<Option<Tensor>> {
         return Ok(None);
     }
     let (n, k) = w.shape().dims2()?;
-    if k == 0 || !k.is_multiple_of(QK_K) || x.dim(candle_core::D::Minus1)? != k {
+    // No rows (an empty step) is candle's to answer: a zero-length chunk below would panic.
+    if k == 0
+        || !k.is_multiple_of(QK_K)
+        || x.dim(candle_core::D::Minus1)? != k
+        || x.elem_count() == 0
+    {
         return Ok(None);
     }
     let per_row = k / QK_K;
@@ -417,6 +422,8 @@ mod tests {
             let err = crate::simd::max_abs_diff(&ours, &want);
             assert!(err <= 1e-5 * scale, "{rows} rows: {err} of {scale}");
         }
+        let empty = Tensor::zeros((1, 0, 512), DType::F32, &Device::Cpu).unwrap();
+        assert!(q4k_rows(&q, &empty).unwrap().is_none());
         let q8 = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
         let x = crate::simd::seeded(&[1, 1, 512], 1.0, 3)
             .to_dtype(DType::F32)
