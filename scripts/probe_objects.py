@@ -86,24 +86,31 @@ def near_mask(mask):
     return near
 
 
-def lands_in(answer, near):
-    """Whether the answer's first point (Molmo's 0-100 coordinates) lies in the mask `near`."""
+def answer_pixel(answer, shape):
+    """The answer's first point (Molmo's 0-100 coordinates) in pixels of an image of `shape`
+    (rows, columns), or None without one."""
     m = re.search(r'x="([\d.]+)" y="([\d.]+)"', answer)
     if not m:
+        return None
+    h, w = shape
+    return float(m.group(1)) / 100 * w, float(m.group(2)) / 100 * h
+
+
+def lands_in(answer, near):
+    """Whether the answer's first point lies in the mask `near`."""
+    p = answer_pixel(answer, near.shape)
+    if p is None:
         return False
     h, w = near.shape
-    x = min(int(float(m.group(1)) / 100 * w), w - 1)
-    y = min(int(float(m.group(2)) / 100 * h), h - 1)
-    return bool(near[y, x])
+    return bool(near[min(int(p[1]), h - 1), min(int(p[0]), w - 1)])
 
 
 def nearest_object(answer, seg, objects):
     """The seg id of the object whose pixels lie nearest the answer's first point (None without one)."""
-    m = re.search(r'x="([\d.]+)" y="([\d.]+)"', answer)
-    if not m:
+    p = answer_pixel(answer, seg.shape)
+    if p is None:
         return None
-    h, w = seg.shape
-    x, y = float(m.group(1)) / 100 * w, float(m.group(2)) / 100 * h
+    x, y = p
     best = None
     for i, _ in objects:
         ys, xs = np.nonzero(seg == i)
