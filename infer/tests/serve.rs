@@ -282,9 +282,9 @@ fn served_predictions_equal_predict_json_for_one_task_and_two() {
     let o = cmd.output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_same(&as_list(serde_json::from_slice(&o.stdout).unwrap()), &local);
-    // /v1/model describes what was loaded.
+    // /v1/model describes what was loaded: `--dtype auto` (the default) resolved for this CPU.
     let m = c.model().unwrap();
-    assert_eq!(m["dtype"], "f32");
+    assert_eq!(m["dtype"], graspmolmo_model::WeightFormat::auto().0.name());
     assert_eq!(m["device"], "cpu");
     assert!(m["parameters"].as_u64().unwrap() > 1000, "{m}");
     // With speculative decoding the answers are the same, with drafts from earlier answers too.

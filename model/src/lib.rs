@@ -13,7 +13,7 @@ pub mod error;
 pub mod generation;
 pub mod loading;
 pub mod molmo;
-#[cfg(feature = "onednn")]
+#[cfg(graspmolmo_onednn)]
 pub mod onednn;
 mod ops;
 pub mod point_ops;
@@ -25,7 +25,7 @@ pub use alloc::{
 };
 pub use autograd::AutogradScope;
 pub use contact_graspnet::{CgnConfig, CgnOutput, ContactGraspNet, FpsSampling};
-pub use dense::{bf16_kernels, Bf16Kernels};
+pub use dense::{bf16_kernels, onednn_built, Bf16Kernels};
 pub use error::{ModelError, Result};
 pub use generation::{
     DraftStats, Generation, GenerationConfig, NgramDraft, Prefix, Sampling, StopReason,

@@ -57,15 +57,34 @@ impl Molmo {
     ) -> Result<Self> {
         let format = format.into();
         ckpt.validate(&expected_tensors(cfg)?)?;
+        Molmo::new_in(cfg, ckpt.into_var_builder(format.dtype, device), format)
+    }
+
+    /// Builds the model from `vb` held as `format` says: the decoder quantized while loading
+    /// (`q8`/`q4`), or the linear layers' matrices in bf16 and every other tensor in f32
+    /// (`bf16-f32`, whatever `vb`'s dtype; any quantization gives way), else dense in `vb`'s
+    /// dtype.
+    pub fn new_in(
+        cfg: &Config,
+        vb: candle_nn::VarBuilder<'static>,
+        format: WeightFormat,
+    ) -> Result<Self> {
+        if format.bf16_weights {
+            let vb = crate::dense::bf16_linears(vb);
+            let mut model = Molmo::new_with(cfg, vb, &DecoderWeights::Dense)?;
+            model.bf16_weights = true;
+            return Ok(model);
+        }
         let w = format
             .quantization
             .map_or(DecoderWeights::Dense, DecoderWeights::Quantize);
-        Molmo::new_with(cfg, ckpt.into_var_builder(format.dtype, device), &w)
+        Molmo::new_with(cfg, vb, &w)
     }
 
     /// A quantized folder's GGUF file: names and shapes validated, the block-quantized matrices
     /// kept as they are, the other tensors in `format.dtype`. Asking for another quantization
-    /// than the stored one is an error (re-quantize from the dense checkpoint instead).
+    /// than the stored one is an error (re-quantize from the dense checkpoint instead);
+    /// `bf16-f32` (a dense format) reads the folder as it is, the other tensors in f32.
     pub fn from_gguf(
         cfg: &Config,
         path: &Path,

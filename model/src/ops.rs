@@ -2,7 +2,8 @@
 //! its dtype dispatch inside `cpu_fwd` (as candle-nn's `ops.rs`): Molmo's softmax (f32, with a
 //! backward pass), CLIP's quick_gelu (f32 with a backward pass, bf16), the residual add (f32,
 //! bf16), SwiGLU and the projector's silu product, the decoder's RMS norm (bf16),
-//! Contact-GraspNet's MLP epilogue (f32). Each runs on contiguous CPU tensors, rows in parallel
+//! Contact-GraspNet's MLP epilogue (f32), and the product of f32 activations with a bf16
+//! matrix (`dense::bf16_weight_linear`). Each runs on contiguous CPU tensors, rows in parallel
 //! with rayon; the entry functions fall back to candle's composed ops elsewhere (other dtypes and
 //! devices), and inside an [`AutogradScope`](crate::autograd::AutogradScope) (training) to the
 //! differentiable ones. The bf16 kernels read bf16, compute in f32 and round as candle's composed
@@ -13,7 +14,9 @@ use half::bf16;
 use rayon::prelude::*;
 
 use crate::autograd::differentiable;
-use crate::simd::{bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map};
+use crate::simd::{
+    bf16_to_f32 as f32_of, exp, f32_to_bf16 as bf16_of, kernel, max, sum_map, LANES,
+};
 
 type OpResult = candle_core::Result<(CpuStorage, Shape)>;
 
@@ -718,5 +721,214 @@ mod bf16_tests {
         assert_eq!(max_abs_diff(&quick_gelu(&b).unwrap(), &composed), 0.0);
         let bw = values(8, 1.0, 9);
         assert!(rms_norm(&b, &bw, 1e-6).unwrap().is_none());
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Products with a bf16 matrix under f32 activations
+// ------------------------------------------------------------------------------------------------
+
+/// `x W^T` of a contiguous f32 `x` `[m, k]` and a contiguous bf16 `W` `[n, k]`, as f32
+/// `[m, n]`. Below [`BF16_DOT_ROWS`] rows (decode) each output is a dot product over `k` in
+/// [`LANES`] partial sums, `W`'s rows in parallel, each read once for all `m` rows and widened
+/// in registers; from it on (x86-64) `W` is converted to f32 a slab of rows at a time (in
+/// parallel) and each slab's product written by gemm straight into its columns of the output.
+pub(crate) struct Bf16Product;
+
+/// From this many input rows on, [`Bf16Product`] converts slabs of the matrix for gemm.
+pub(crate) const BF16_DOT_ROWS: usize = 16;
+
+/// Rows of `W` per parallel task of [`Bf16Product`]'s dot products.
+const BF16_ROWS_PER_TASK: usize = 32;
+
+kernel! {
+    /// `out[j * m + i] = x_i . w_j` for the rows `w_j` of one task (`x` holds `m` rows of `k`).
+    fn bf16_dots(out: &mut [f32], x: &[f32], w: &[bf16], k: usize) {
+        let m = x.len() / k;
+        for (j, wr) in w.chunks_exact(k).enumerate() {
+            for (i, xr) in x.chunks_exact(k).enumerate() {
+                let mut acc = [0f32; LANES];
+                let (wc, xc) = (wr.chunks_exact(LANES), xr.chunks_exact(LANES));
+                let mut s = 0f32;
+                for (&a, &b) in wc.remainder().iter().zip(xc.remainder()) {
+                    s += b * f32_of(a);
+                }
+                for (wv, xv) in wc.zip(xc) {
+                    for l in 0..LANES {
+                        acc[l] += xv[l] * f32_of(wv[l]);
+                    }
+                }
+                out[j * m + i] = acc.iter().sum::<f32>() + s;
+            }
+        }
+    }
+}
+
+impl CustomOp2 for Bf16Product {
+    fn name(&self) -> &'static str {
+        "bf16-matrix-product"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> OpResult {
+        let x = contiguous_f32(s1, l1, "the input of a bf16-matrix product")?;
+        let w = contiguous_bf16(s2, l2, "the matrix of a bf16-matrix product")?;
+        let (m, k) = l1.shape().dims2()?;
+        let (n, k2) = l2.shape().dims2()?;
+        if k != k2 || k == 0 {
+            candle_core::bail!("bf16-matrix product of [{m}, {k}] and [{n}, {k2}]^T");
+        }
+        if m == 0 || n == 0 {
+            return Ok((CpuStorage::F32(Vec::new()), Shape::from((m, n))));
+        }
+        if m >= BF16_DOT_ROWS {
+            return slab_products(x, w, m, n, k, BF16_SLAB);
+        }
+        // Outputs by matrix row (`[n, m]`), transposed at the end when there are several rows.
+        let mut out_t = vec![0f32; n * m];
+        out_t
+            .par_chunks_mut(BF16_ROWS_PER_TASK * m)
+            .zip(w.par_chunks(BF16_ROWS_PER_TASK * k))
+            .for_each(|(o, w)| bf16_dots(o, x, w, k));
+        let out = match m {
+            1 => out_t,
+            _ => {
+                let mut out = vec![0f32; n * m];
+                for (j, row) in out_t.chunks_exact(m).enumerate() {
+                    for (i, &v) in row.iter().enumerate() {
+                        out[i * n + j] = v;
+                    }
+                }
+                out
+            }
+        };
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+kernel! {
+    fn bf16_to_f32_chunk(o: &mut [f32], x: &[bf16]) {
+        for (o, &x) in o.iter_mut().zip(x) {
+            *o = f32_of(x);
+        }
+    }
+}
+
+/// f32 values per converted slab of a bf16 matrix in [`Bf16Product`] (64 MiB).
+const BF16_SLAB: usize = 1 << 24;
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// The converted slab, kept between products on the thread that runs them (a fresh buffer's
+    /// page faults cost more than its conversion): at most [`BF16_SLAB`] values, 64 MiB.
+    static SLAB: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`Bf16Product`]'s many-rows product in slabs of at most `slab_values` converted values.
+#[cfg(target_arch = "x86_64")]
+fn slab_products(
+    x: &[f32],
+    w: &[bf16],
+    m: usize,
+    n: usize,
+    k: usize,
+    slab_values: usize,
+) -> OpResult {
+    SLAB.with_borrow_mut(|slab| slab_products_in(slab, x, w, (m, n, k), slab_values))
+}
+
+#[cfg(target_arch = "x86_64")]
+fn slab_products_in(
+    slab: &mut Vec<f32>,
+    x: &[f32],
+    w: &[bf16],
+    (m, n, k): (usize, usize, usize),
+    slab_values: usize,
+) -> OpResult {
+    let rows = (slab_values / k).clamp(1, n);
+    if slab.len() < rows * k {
+        slab.resize(rows * k, 0.0);
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(m * n);
+    let threads = rayon::current_num_threads();
+    for j in (0..n).step_by(rows) {
+        let nc = rows.min(n - j);
+        let part = &mut slab[..nc * k];
+        part.par_chunks_mut(CHUNK)
+            .zip(w[j * k..(j + nc) * k].par_chunks(CHUNK))
+            .for_each(|(o, x)| bf16_to_f32_chunk(o, x));
+        // SAFETY: dst is the `m x nc` block at column `j` of the `m x n` row-major output
+        // (row stride n), inside its capacity; lhs is `x` (`m x k`, row stride k) and rhs the
+        // slab read as its transpose (`k x nc`: element (t, c) at c * k + t), both in bounds.
+        // With `read_dst` false gemm writes every element of the block without reading it.
+        unsafe {
+            gemm::gemm(
+                m,
+                nc,
+                k,
+                out.as_mut_ptr().add(j),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                part.as_ptr(),
+                k as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(threads),
+            );
+        }
+    }
+    // SAFETY: the slabs' blocks cover every column of every row, so all m * n values are written.
+    unsafe { out.set_len(m * n) };
+    Ok((CpuStorage::F32(out), Shape::from((m, n))))
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn slab_products(_: &[f32], _: &[bf16], _: usize, _: usize, _: usize, _: usize) -> OpResult {
+    candle_core::bail!(
+        "the bf16 slab product is built for x86-64 only (elsewhere: candle's matmul)"
+    )
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod slab_tests {
+    use super::*;
+    use crate::simd::seeded;
+
+    /// The slab product gives the f32 product of the stored matrix however the matrix is cut
+    /// (one slab, several of one size with a shorter last one, one row each).
+    #[test]
+    fn slab_products_are_the_f32_product_in_any_cut() {
+        let (m, n, k) = (20, 70, 37);
+        let x = seeded(&[m, k], 1.0, 1).to_dtype(DType::F32).unwrap();
+        let w = seeded(&[n, k], 1.0, 2);
+        let want = x
+            .matmul(&w.to_dtype(DType::F32).unwrap().t().unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let ws = w.flatten_all().unwrap().to_vec1::<bf16>().unwrap();
+        for slab in [n * k, 16 * k, k] {
+            let (out, shape) = slab_products(&xs, &ws, m, n, k, slab).unwrap();
+            assert_eq!(shape.dims(), [m, n]);
+            let CpuStorage::F32(out) = out else {
+                panic!("f32 out")
+            };
+            for (a, b) in out.iter().zip(&want) {
+                assert!(
+                    (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+                    "slab {slab}: {a} vs {b}"
+                );
+            }
+        }
     }
 }

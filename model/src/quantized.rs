@@ -60,12 +60,15 @@ impl std::fmt::Display for Quantization {
     }
 }
 
-/// How a model's weights are held: the float dtype of every dense tensor, and optionally a
-/// weight-only quantization of the decoder.
+/// How a model's weights are held: the float dtype of every dense tensor, optionally a
+/// weight-only quantization of the decoder, or (`bf16_weights`, with `dtype` f32 and no
+/// quantization) every linear layer's matrix stored in bf16 and computed in f32 (`bf16-f32`:
+/// half of f32's memory, without bf16 arithmetic, for CPUs with no native bf16).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WeightFormat {
     pub dtype: DType,
     pub quantization: Option<Quantization>,
+    pub bf16_weights: bool,
 }
 
 impl From<DType> for WeightFormat {
@@ -73,6 +76,7 @@ impl From<DType> for WeightFormat {
         Self {
             dtype,
             quantization: None,
+            bf16_weights: false,
         }
     }
 }
@@ -84,22 +88,68 @@ impl WeightFormat {
             "f32" => DType::F32,
             "bf16" => DType::BF16,
             "f16" => DType::F16,
+            "bf16-f32" => return Some(Self::BF16_F32),
             _ => {
                 return Quantization::parse(s).map(|q| Self {
                     dtype: DType::F32,
                     quantization: Some(q),
+                    bf16_weights: false,
                 })
             }
         };
         Some(dtype.into())
     }
 
-    /// `f32`, `bf16`, `f16`, or `q8`/`q4` (quantized decoder, the rest in f32).
+    /// The float format that runs fastest on this CPU in this build, with why: bf16 where its
+    /// products take oneDNN's native kernels (an AVX512-BF16 or AMX CPU, a build with oneDNN,
+    /// `GRASPMOLMO_ONEDNN` not `0`); elsewhere `bf16-f32`, the matrices stored in bf16 and
+    /// computed in f32 (candle's bf16 arithmetic converts to f32 and runs slower than f32, but
+    /// bf16 matrices read half the bytes: the same time to the first token as f32, decode 2.3x
+    /// faster; docs/models.md, "`--dtype auto`").
+    pub fn auto() -> (Self, &'static str) {
+        match crate::dense::bf16_kernels() {
+            crate::dense::Bf16Kernels::OneDnn => (
+                DType::BF16.into(),
+                "bf16: this CPU computes bf16 natively (AVX512-BF16/AMX) and oneDNN is built in",
+            ),
+            crate::dense::Bf16Kernels::Candle => (Self::BF16_F32, auto_elsewhere_reason()),
+        }
+    }
+
+    /// Linear layers' matrices in bf16, computed in f32; the rest in f32.
+    pub const BF16_F32: Self = Self {
+        dtype: DType::F32,
+        quantization: None,
+        bf16_weights: true,
+    };
+
+    /// `f32`, `bf16`, `f16`, `bf16-f32` (bf16 matrices, f32 compute), or `q8`/`q4` (quantized
+    /// decoder, the rest in f32).
     pub fn name(&self) -> String {
         match self.quantization {
             Some(q) => q.name().to_string(),
+            None if self.bf16_weights => "bf16-f32".to_string(),
             None => format!("{:?}", self.dtype).to_lowercase(),
         }
+    }
+}
+
+/// Why [`WeightFormat::auto`] chose `bf16-f32` here.
+fn auto_elsewhere_reason() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    let native = std::arch::is_x86_feature_detected!("avx512bf16");
+    #[cfg(not(target_arch = "x86_64"))]
+    let native = false;
+    match (native, crate::dense::onednn_built()) {
+        (false, _) => {
+            "bf16-f32: this CPU has no native bf16 products (no AVX512-BF16/AMX): bf16 matrices, \
+             f32 arithmetic"
+        }
+        (true, false) => {
+            "bf16-f32: this build has no oneDNN for the CPU's native bf16 (install libdnnl-dev \
+             and rebuild)"
+        }
+        (true, true) => "bf16-f32: oneDNN is turned off (GRASPMOLMO_ONEDNN=0)",
     }
 }
 
@@ -506,5 +556,24 @@ mod tests {
                 "{q}: block and dequantized products differ by {err_paths}"
             );
         }
+    }
+
+    /// Every format's name parses back to it; `auto` computes bf16 only where this CPU's bf16
+    /// products take oneDNN's native kernels, and says why.
+    #[test]
+    fn format_names_round_trip_and_auto_takes_bf16_only_where_it_is_native() {
+        for name in ["f32", "bf16", "f16", "bf16-f32", "q8", "q4"] {
+            let f = WeightFormat::parse(name).expect(name);
+            assert_eq!(f.name(), name);
+        }
+        assert_eq!(WeightFormat::parse("bf17"), None);
+        let (f, why) = WeightFormat::auto();
+        let native = crate::dense::bf16_kernels() == crate::dense::Bf16Kernels::OneDnn;
+        let want = match native {
+            true => WeightFormat::from(DType::BF16),
+            false => WeightFormat::BF16_F32,
+        };
+        assert_eq!(f, want, "{why}");
+        assert!(why.starts_with(&format!("{}:", f.name())), "{why}");
     }
 }

@@ -1,6 +1,6 @@
 //! Scalar building blocks that the compiler vectorises (no calls, no branches): `exp`, and
-//! bf16 <-> f32 conversions; plus [`kernel!`], which compiles a function for AVX-512 as well and
-//! picks that build when the CPU has it (the default x86-64 target only allows SSE2).
+//! bf16 <-> f32 conversions; plus [`kernel!`], which compiles a function for AVX2 and AVX-512 as
+//! well and picks the widest build the CPU has (the default x86-64 target only allows SSE2).
 
 /// `e^x` for f32 within 2 ulp on [-87, 88] (Cephes' polynomial after `x = n ln 2 + r`): 0 below
 /// -87.3, +inf above 88.7, NaN for NaN. No libm call, so loops over it vectorise.
@@ -51,7 +51,7 @@ pub(crate) fn f32_to_bf16(x: f32) -> half::bf16 {
 
 /// Lanes of the reductions below: float sums are not reassociated by the compiler, so a loop
 /// with one accumulator stays scalar; sixteen independent ones vectorise.
-const LANES: usize = 16;
+pub(crate) const LANES: usize = 16;
 
 /// `sum(f(x))` over `x`, in [`LANES`] partial sums.
 #[inline(always)]
@@ -97,9 +97,22 @@ pub(crate) fn has_avx512() -> bool {
     })
 }
 
-/// Defines a function whose body is compiled twice, portable and with AVX-512 enabled, the
-/// AVX-512 build picked at run time when the CPU has it: the loops in the body vectorise 16 wide
-/// (the default x86-64 target allows only SSE2), and other CPUs run the portable build.
+/// True when this CPU runs the AVX2 builds of [`kernel!`] functions (AVX2 and FMA: Haswell and
+/// later, every AMD Zen).
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx2() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    })
+}
+
+/// Defines a function whose body is compiled three times, portable, with AVX2 and with AVX-512
+/// enabled, the widest build the CPU has picked at run time: the loops in the body vectorise 8
+/// or 16 wide (the default x86-64 target allows only SSE2's 4). The body is the same code in
+/// each, and Rust neither reorders float sums nor contracts `a * b + c` without being asked, so
+/// the three builds give the same bits.
 macro_rules! kernel {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$meta])*
@@ -112,9 +125,19 @@ macro_rules! kernel {
                 portable($($arg),*)
             }
             #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2($($arg: $ty),*) {
+                portable($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
             if $crate::simd::has_avx512() {
                 // SAFETY: the features `avx512` is compiled for were detected at run time.
                 return unsafe { avx512($($arg),*) };
+            }
+            #[cfg(target_arch = "x86_64")]
+            if $crate::simd::has_avx2() {
+                // SAFETY: as above, for `avx2`'s.
+                return unsafe { avx2($($arg),*) };
             }
             portable($($arg),*)
         }
@@ -203,8 +226,8 @@ mod tests {
         }
     }
 
-    /// Both builds of a kernel give the same bits (the AVX-512 one is taken on this CPU when it
-    /// has the features; `exp` is the same arithmetic in either).
+    /// Every build of a kernel gives the same bits (the widest this CPU has is taken, AVX-512 or
+    /// AVX2; `exp` is the same arithmetic in each).
     #[test]
     fn kernels_run_their_body() {
         let x: Vec<f32> = (0..1000).map(|i| i as f32 / 10.0 - 50.0).collect();

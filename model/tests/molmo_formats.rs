@@ -23,6 +23,11 @@
 //! product for each quantized matrix on the way; n_q of them add like a random walk, and we allow
 //! two of that: `2 sqrt(n_q) 2^-7`.
 //!
+//! `bf16-f32` (the linear layers' matrices stored in bf16, every product and activation in f32)
+//! is checked the same way against the f32 model on its weights (every 2-D `*.weight` rounded to
+//! bf16, as loading it rounds them): what is left is f32 arithmetic in another summation order,
+//! so the tolerance is the f32 parity bound, 1e-4 of the largest logit.
+//!
 //! A random model's logits have near-ties everywhere: a format may take another token where the
 //! reference's top-2 margin is below its error, so tokens are compared only where the margin is
 //! wider than twice the tolerance, and a freely generated sequence only up to the reference's first
@@ -62,6 +67,7 @@ fn quantized_formats() -> [WeightFormat; 2] {
     [Quantization::Q8, Quantization::Q4].map(|q| WeightFormat {
         dtype: DType::F32,
         quantization: Some(q),
+        bf16_weights: false,
     })
 }
 
@@ -95,6 +101,31 @@ fn dequantized(model: &Molmo, dir: &std::path::Path) -> Molmo {
             .unwrap_or_else(|| panic!("no tensor {name}"));
         assert_eq!(old.dims(), tensors[&name].dims(), "{name}");
     }
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    Molmo::from_dir(dir, DType::F32, &Device::Cpu).unwrap()
+}
+
+/// The f32 model on `bf16-f32`'s weights: the fixture's checkpoint in f32 with every linear
+/// layer's matrix (each 2-D `*.weight`) rounded to bf16, written into `dir` and loaded dense.
+fn bf16_rounded(dir: &std::path::Path) -> Molmo {
+    graspmolmo_tests::copy_dir(&fixture("molmo-tiny"), dir);
+    let path = dir.join("model.safetensors");
+    let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(&path, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, t)| {
+            let t = t.to_dtype(DType::F32).unwrap();
+            let t = match t.rank() == 2 && k.ends_with(".weight") {
+                true => t
+                    .to_dtype(DType::BF16)
+                    .unwrap()
+                    .to_dtype(DType::F32)
+                    .unwrap(),
+                false => t,
+            };
+            (k, t)
+        })
+        .collect();
     candle_core::safetensors::save(&tensors, &path).unwrap();
     Molmo::from_dir(dir, DType::F32, &Device::Cpu).unwrap()
 }
@@ -362,6 +393,16 @@ fn check_formats(
         let tol = kernel_tolerance(&model);
         check_format(&model, &reference, ids, image, &refs, &tokens, tol, &what);
     }
+    let format = WeightFormat::BF16_F32;
+    let model = Molmo::from_dir(fixture("molmo-tiny"), format, &Device::Cpu).unwrap();
+    assert_eq!(model.weight_format(), format);
+    let reference = bf16_rounded(&tmp.path().join(format.name()));
+    let ref_enc = encode(&reference);
+    let (refs, tokens) = computed_refs(&reference, ids, ref_enc.as_ref().map(|e| &e.1), stored);
+    let enc = encode(&model);
+    let what = format!("{prompt}, {} (against f32 on its weights)", format.name());
+    let image = enc.as_ref().map(|(i, e)| (*i, e));
+    check_format(&model, &reference, ids, image, &refs, &tokens, 1e-4, &what);
 }
 
 #[test]
@@ -406,6 +447,7 @@ fn streamed_quantize_writes_the_blocks_of_quantize_on_load() {
             WeightFormat {
                 dtype: DType::F32,
                 quantization: Some(q),
+                bf16_weights: false,
             },
             &Device::Cpu,
         )

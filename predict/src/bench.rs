@@ -5,26 +5,21 @@ use std::time::Instant;
 
 use candle_core::{DType, Device};
 use graspmolmo_core::{Processor, RgbImage};
-use graspmolmo_model::{Config, DecoderWeights, Molmo, WeightFormat};
+use graspmolmo_model::{Config, Molmo, WeightFormat};
 use graspmolmo_weights::SyntheticBackend;
 
 use crate::{inputs, Result};
 
-/// A model with seeded synthetic weights for `cfg`, its decoder quantized if `format` says so.
+/// A model with seeded synthetic weights for `cfg`, held as `format` says
+/// ([`Molmo::new_in`]: its decoder quantized, or its matrices in bf16 under f32).
 pub fn synthetic_model(
     cfg: &Config,
     format: impl Into<WeightFormat>,
     device: &Device,
 ) -> Result<Molmo> {
     let format = format.into();
-    let w = format
-        .quantization
-        .map_or(DecoderWeights::Dense, DecoderWeights::Quantize);
-    Ok(Molmo::new_with(
-        cfg,
-        SyntheticBackend::new(7, 0.02).var_builder(format.dtype, device),
-        &w,
-    )?)
+    let vb = SyntheticBackend::new(7, 0.02).var_builder(format.dtype, device);
+    Ok(Molmo::new_in(cfg, vb, format)?)
 }
 
 /// The machine's sustained read bandwidth in bytes per second: `threads` threads each summing

@@ -61,7 +61,7 @@ pub enum BenchCommand {
         new_tokens: usize,
         #[arg(long, default_value_t = 3)]
         runs: usize,
-        #[arg(long, value_enum, default_value = "f32")]
+        #[arg(long, value_enum, default_value = "auto")]
         dtype: DtypeArg,
         #[arg(long)]
         json: bool,
@@ -137,7 +137,7 @@ pub enum BenchCommand {
         max_new_tokens: usize,
         #[arg(long, default_value_t = 3)]
         runs: usize,
-        #[arg(long, value_enum, default_value = "f32")]
+        #[arg(long, value_enum, default_value = "auto")]
         dtype: DtypeArg,
         #[arg(long)]
         json: bool,

@@ -57,7 +57,7 @@ pub struct EvalArgs {
     /// Prompt template: graspmolmo or molmo-point (the paper's Molmo baseline).
     #[arg(long, default_value = "graspmolmo")]
     template: String,
-    #[arg(long, value_enum, default_value = "f32")]
+    #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     #[arg(long, default_value_t = 256)]
     max_new_tokens: usize,

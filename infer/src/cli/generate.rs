@@ -22,7 +22,7 @@ pub struct GenerateCmd {
     prompt: String,
     #[arg(long, default_value_t = 256)]
     max_new_tokens: usize,
-    #[arg(long, value_enum, default_value = "f32")]
+    #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     /// Sample at this temperature instead of greedy decoding.
     #[arg(long)]

@@ -27,28 +27,48 @@ pub mod serve;
 pub const EXIT_CODES: &str = "Exit codes: 0 success, 1 failure, 2 bad input or a missing resource (file, tensor, field), 3 (predict, demo) the model's answer has no point.";
 
 /// The weights' format on the command line: a float dtype, or a weight-only quantized decoder
-/// (`q8`, `q4`; the rest in f32) made while loading or read from a `quantize` folder.
+/// (`q8`, `q4`; the rest in f32) made while loading or read from a `quantize` folder; `auto`
+/// (the default) is the float format this CPU and build run fastest
+/// ([`WeightFormat::auto`]: bf16 where oneDNN runs it natively, else bf16-f32).
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DtypeArg {
+    /// bf16 on CPUs with native bf16 products (AVX512-BF16/AMX) in a build with oneDNN, else
+    /// bf16-f32 (the fastest format here; f32 for the reference's exact answer).
+    Auto,
+    /// Every tensor and every product in f32.
     F32,
+    /// Weights and activations in bf16 (fast only where the CPU computes bf16 natively).
     Bf16,
+    /// Weights and activations in f16.
     F16,
+    /// The linear layers' matrices stored in bf16 and computed in f32 (half of f32's memory,
+    /// f32 arithmetic; the rest in f32).
+    Bf16F32,
+    /// The decoder's matrices in 8-bit blocks (Q8_0), the rest in f32.
     Q8,
+    /// The decoder's matrices in 4-bit blocks (Q4_K, else Q4_0; the LM head Q8_0), the rest in f32.
     Q4,
 }
 
 impl From<DtypeArg> for WeightFormat {
     fn from(d: DtypeArg) -> Self {
         let (dtype, quantization) = match d {
+            DtypeArg::Auto => {
+                let (format, why) = WeightFormat::auto();
+                tracing::info!("--dtype auto: {why}");
+                return format;
+            }
             DtypeArg::F32 => (DType::F32, None),
             DtypeArg::Bf16 => (DType::BF16, None),
             DtypeArg::F16 => (DType::F16, None),
+            DtypeArg::Bf16F32 => return WeightFormat::BF16_F32,
             DtypeArg::Q8 => (DType::F32, Some(Quantization::Q8)),
             DtypeArg::Q4 => (DType::F32, Some(Quantization::Q4)),
         };
         WeightFormat {
             dtype,
             quantization,
+            bf16_weights: false,
         }
     }
 }

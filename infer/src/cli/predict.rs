@@ -248,7 +248,7 @@ pub struct PredictArgs {
     template: String,
     #[arg(long, default_value_t = 256)]
     max_new_tokens: usize,
-    #[arg(long, value_enum, default_value = "f32")]
+    #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     /// Drop candidates whose grasp point is a fallback farther than this (metres).
     #[arg(long)]

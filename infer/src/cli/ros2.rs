@@ -31,7 +31,7 @@ pub struct Ros2Cmd {
     /// Revision of a hub model (branch, tag or commit).
     #[arg(long)]
     revision: Option<String>,
-    #[arg(long, value_enum, default_value = "f32")]
+    #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     /// Prompt template: graspmolmo (the original) or molmo-point (the paper's Molmo baseline).
     #[arg(long, default_value = "graspmolmo")]

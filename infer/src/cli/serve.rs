@@ -19,7 +19,7 @@ pub struct ServeCmd {
     model: String,
     #[arg(long)]
     revision: Option<String>,
-    #[arg(long, value_enum, default_value = "f32")]
+    #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     /// Address to listen on; anything but a loopback address exposes the robot's predictor to the network.
     #[arg(long, default_value = "127.0.0.1")]

@@ -37,6 +37,8 @@ pub struct Molmo {
     device: Device,
     dtype: DType,
     quantization: Option<Quantization>,
+    /// The linear layers' matrices are bf16 under f32 activations (`WeightFormat::BF16_F32`).
+    pub(crate) bf16_weights: bool,
     vision_encodings: AtomicUsize,
 }
 
@@ -68,6 +70,7 @@ impl Molmo {
             device: vb.device().clone(),
             dtype: vb.dtype(),
             quantization: w.quantization(),
+            bf16_weights: false,
             vision_encodings: AtomicUsize::new(0),
         })
     }
@@ -82,6 +85,7 @@ impl Molmo {
         WeightFormat {
             dtype: self.dtype,
             quantization: self.quantization,
+            bf16_weights: self.bf16_weights,
         }
     }
 
