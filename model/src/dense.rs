@@ -26,6 +26,15 @@ pub fn bf16_kernels() -> Bf16Kernels {
     Bf16Kernels::Candle
 }
 
+/// Whether this CPU computes bf16 products natively (AVX512-BF16; AMX CPUs have it): where
+/// oneDNN's bf16 kernels run, and `--dtype auto` takes bf16.
+pub(crate) fn native_bf16_cpu() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512bf16");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Whether this build has oneDNN compiled in (feature `onednn`, or libdnnl-dev found at build
 /// time: `model/build.rs`); whether it is used also depends on the CPU ([`bf16_kernels`]).
 pub fn onednn_built() -> bool {

@@ -91,10 +91,7 @@ pub fn enabled() -> bool {
     static ON: OnceLock<bool> = OnceLock::new();
     *ON.get_or_init(|| {
         let wanted = std::env::var("GRASPMOLMO_ONEDNN").map_or(true, |v| v != "0");
-        #[cfg(target_arch = "x86_64")]
-        let cpu = std::arch::is_x86_feature_detected!("avx512bf16");
-        #[cfg(not(target_arch = "x86_64"))]
-        let cpu = false;
+        let cpu = crate::dense::native_bf16_cpu();
         let on = wanted && cpu;
         tracing::debug!(on, wanted, cpu, "oneDNN products");
         on

@@ -783,26 +783,39 @@ impl CustomOp2 for Bf16Product {
         if m >= BF16_DOT_ROWS {
             return slab_products(x, w, m, n, k, BF16_SLAB);
         }
-        // Outputs by matrix row (`[n, m]`), transposed at the end when there are several rows.
-        let mut out_t = vec![0f32; n * m];
-        out_t
-            .par_chunks_mut(BF16_ROWS_PER_TASK * m)
-            .zip(w.par_chunks(BF16_ROWS_PER_TASK * k))
-            .for_each(|(o, w)| bf16_dots(o, x, w, k));
-        let out = match m {
-            1 => out_t,
-            _ => {
-                let mut out = vec![0f32; n * m];
-                for (j, row) in out_t.chunks_exact(m).enumerate() {
-                    for (i, &v) in row.iter().enumerate() {
-                        out[i * n + j] = v;
-                    }
-                }
-                out
-            }
-        };
+        let out = by_outputs(n, m, BF16_ROWS_PER_TASK, |first, o| {
+            bf16_dots(o, x, &w[first * k..(first + o.len() / m) * k], k)
+        });
         Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
+}
+
+/// The `[m, n]` (row-major) outputs of a product of `m >= 1` rows computed output by output:
+/// `f(first, chunk)` fills the outputs `first..first + chunk.len() / m` for every row (`chunk`
+/// is `[outputs, m]`), in parallel runs of `per_task` outputs; transposed at the end when there
+/// are several rows. Decode's products on stored matrices: [`Bf16Product`], and
+/// `quantized::q4k_rows` on Q4_K blocks.
+pub(crate) fn by_outputs(
+    n: usize,
+    m: usize,
+    per_task: usize,
+    f: impl Fn(usize, &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let mut by_output = vec![0f32; n * m];
+    by_output
+        .par_chunks_mut(per_task * m)
+        .enumerate()
+        .for_each(|(t, chunk)| f(t * per_task, chunk));
+    if m == 1 {
+        return by_output;
+    }
+    let mut out = vec![0f32; n * m];
+    for (j, ys) in by_output.chunks_exact(m).enumerate() {
+        for (i, &y) in ys.iter().enumerate() {
+            out[i * n + j] = y;
+        }
+    }
+    out
 }
 
 kernel! {

@@ -136,11 +136,10 @@ impl WeightFormat {
 
 /// Why [`WeightFormat::auto`] chose `bf16-f32` here.
 fn auto_elsewhere_reason() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    let native = std::arch::is_x86_feature_detected!("avx512bf16");
-    #[cfg(not(target_arch = "x86_64"))]
-    let native = false;
-    match (native, crate::dense::onednn_built()) {
+    match (
+        crate::dense::native_bf16_cpu(),
+        crate::dense::onednn_built(),
+    ) {
         (false, _) => {
             "bf16-f32: this CPU has no native bf16 products (no AVX512-BF16/AMX): bf16 matrices, \
              f32 arithmetic"
@@ -356,27 +355,15 @@ fn q4k_rows(w: &QTensor, x: &Tensor) -> candle_core::Result<Option<Tensor>> {
     for (row, q) in xs.chunks_exact(k).zip(xq.chunks_exact_mut(per_row)) {
         BlockQ8K::from_float(row, q);
     }
-    // Output-major while computing (each task owns a run of outputs for every row).
-    let mut by_output = vec![0f32; n * m];
-    by_output
-        .par_chunks_mut(Q4K_OUTPUTS_PER_TASK * m)
-        .enumerate()
-        .for_each(|(t, chunk)| {
-            let first = t * Q4K_OUTPUTS_PER_TASK;
-            for (j, outs) in chunk.chunks_exact_mut(m).enumerate() {
-                let o = first + j;
-                let wr = &blocks[o * per_row..(o + 1) * per_row];
-                for (r, y) in outs.iter_mut().enumerate() {
-                    *y = BlockQ4K::vec_dot(k, wr, &xq[r * per_row..(r + 1) * per_row]);
-                }
+    let out = crate::ops::by_outputs(n, m, Q4K_OUTPUTS_PER_TASK, |first, chunk| {
+        for (j, outs) in chunk.chunks_exact_mut(m).enumerate() {
+            let o = first + j;
+            let wr = &blocks[o * per_row..(o + 1) * per_row];
+            for (r, y) in outs.iter_mut().enumerate() {
+                *y = BlockQ4K::vec_dot(k, wr, &xq[r * per_row..(r + 1) * per_row]);
             }
-        });
-    let mut out = vec![0f32; m * n];
-    for (o, ys) in by_output.chunks_exact(m).enumerate() {
-        for (r, &y) in ys.iter().enumerate() {
-            out[r * n + o] = y;
         }
-    }
+    });
     let mut dims = x.dims().to_vec();
     if let Some(last) = dims.last_mut() {
         *last = n;

@@ -3,11 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::DType;
 use clap::ValueEnum;
 use graspmolmo_data::{DepthImage, Intrinsics, RgbImage};
 use graspmolmo_infer::InferError;
-use graspmolmo_model::{Quantization, WeightFormat};
+use graspmolmo_model::WeightFormat;
 
 pub mod bench;
 pub mod datagen;
@@ -51,25 +50,17 @@ pub enum DtypeArg {
 }
 
 impl From<DtypeArg> for WeightFormat {
+    /// `auto` resolved for this CPU (and logged); every other value is the format of its name
+    /// ([`WeightFormat::parse`], which every value's name parses with: a unit test).
     fn from(d: DtypeArg) -> Self {
-        let (dtype, quantization) = match d {
-            DtypeArg::Auto => {
-                let (format, why) = WeightFormat::auto();
-                tracing::info!("--dtype auto: {why}");
-                return format;
-            }
-            DtypeArg::F32 => (DType::F32, None),
-            DtypeArg::Bf16 => (DType::BF16, None),
-            DtypeArg::F16 => (DType::F16, None),
-            DtypeArg::Bf16F32 => return WeightFormat::BF16_F32,
-            DtypeArg::Q8 => (DType::F32, Some(Quantization::Q8)),
-            DtypeArg::Q4 => (DType::F32, Some(Quantization::Q4)),
-        };
-        WeightFormat {
-            dtype,
-            quantization,
-            bf16_weights: false,
+        if let DtypeArg::Auto = d {
+            let (format, why) = WeightFormat::auto();
+            tracing::info!("--dtype auto: {why}");
+            return format;
         }
+        d.to_possible_value()
+            .and_then(|v| WeightFormat::parse(v.get_name()))
+            .unwrap_or_else(|| unreachable!("every --dtype value but auto is a format's name"))
     }
 }
 
@@ -149,5 +140,30 @@ pub fn parse_pixel(s: &str) -> Result<[f64; 2], String> {
     match parse_numbers(s)?.as_slice() {
         [u, v] => Ok([*u, *v]),
         other => Err(format!("expected U,V (two numbers), got {}", other.len())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every `--dtype` value is `auto` or the name of a weight format, and maps to it.
+    #[test]
+    fn every_dtype_value_names_its_format() {
+        for d in DtypeArg::value_variants() {
+            let name = d
+                .to_possible_value()
+                .expect("a value")
+                .get_name()
+                .to_string();
+            match d {
+                DtypeArg::Auto => assert_eq!(WeightFormat::from(*d), WeightFormat::auto().0),
+                _ => {
+                    let f = WeightFormat::parse(&name).unwrap_or_else(|| panic!("{name}"));
+                    assert_eq!(WeightFormat::from(*d), f);
+                    assert_eq!(f.name(), name);
+                }
+            }
+        }
     }
 }
